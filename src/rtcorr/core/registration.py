@@ -1,0 +1,613 @@
+r"""Subpixel registration of pixel subsets by DFT cross-correlation.
+
+A subset registration answers: by how much has the pattern seen through a small window
+moved from the reference image to the current one? rtcorr follows the method of the
+thesis (Antoš 2020, sections 3.3 and 6.1.1): the cross-correlation of the two subsets is
+computed through the FFT, its integer peak is located, and the peak is refined on the
+continuous correlation that the upsampled matrix-multiplication DFT of Guizar-Sicairos,
+Thurman and Fienup [1]_ samples with a step of :math:`1/\kappa` px. Two changes make it
+accurate and fast enough for many subsets per frame at a high rate.
+
+**Apodisation against bias.** Applied to subsets cut from a larger image, plain DFT
+registration is biased towards zero by 0.1--0.3 px for shifts of 1--2 px: the FFT treats
+the subset as periodic, so its edges, its mean grey level and the part of the pattern that
+leaves the window all correlate. Each subset is therefore made zero-mean under a separable
+Hann window :math:`w` (the weighted mean :math:`\bar f = \sum w f / \sum w` is removed,
+then the window applied), which takes out the DC term exactly and tapers the edges [2]_.
+That cuts the bias about five-fold. The rest comes from the pattern moving under a fixed
+window; it vanishes when the two subsets are aligned, which is why
+:class:`rtcorr.Tracker`, which has the whole frame, resamples the current subset at the
+estimated position and registers the residual again until it converges.
+
+**Newton refinement instead of a 1.5κ × 1.5κ zoom.** The upsampled DFT correlation is the
+trigonometric polynomial
+
+.. math:: c(x, y) = \frac{1}{N_x N_y} \sum_{k_x, k_y} R(k_x, k_y)\,
+          e^{2\pi i (k_x x / N_x + k_y y / N_y)},
+          \qquad R = \overline{F_\mathrm{ref}}\, F_\mathrm{cur},
+
+whose maximum is the displacement :math:`(u, v)`. Its gradient and Hessian are sums of the
+same kind, computed together as one small matrix product per subset, so a few Newton steps
+from the integer peak find the maximum to 1e-6 px at a cost that does not depend on
+:math:`\kappa`. The maximum is then rounded to the :math:`1/\kappa` grid, the resolution
+the user asked for (thesis eq. 3.13); ``upsample=1`` gives the integer peak alone. The
+matrix-multiplication DFT evaluates :math:`O(\kappa^2)` points of the same function for
+the same answer.
+
+**One call for the stack.** All K subsets of a frame are windowed, transformed (one
+real-to-complex FFT call over ``(K, N, N)``), correlated and refined together, with no
+Python loop over subsets. Reference spectra can be prepared once with
+:func:`prepare_references` and reused for every frame. Integer inputs of up to 16 bits and
+float32 inputs are computed in float32.
+
+Sign and axes follow DESIGN.md: ``u`` along columns (x, to the right), ``v`` along rows
+(y, downwards), and ``current(x + u, y + v) ≈ reference(x, y)``. scikit-image's
+``phase_cross_correlation`` returns ``(-v, -u)`` for the same pair.
+
+References
+----------
+.. [1] M. Guizar-Sicairos, S. T. Thurman and J. R. Fienup, "Efficient subpixel image
+   registration algorithms", Opt. Lett. 33, 156--158 (2008). :doi:`10.1364/OL.33.000156`
+.. [2] F. J. Harris, "On the use of windows for harmonic analysis with the discrete
+   Fourier transform", Proc. IEEE 66, 51--83 (1978). :doi:`10.1109/PROC.1978.10837`
+.. [3] J. Antoš, "Optical measurement of displacements using subpixel image
+   registration", doctoral thesis, Czech Technical University in Prague (2020).
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import Any, Literal
+
+import numpy as np
+import scipy.fft
+from numpy.typing import NDArray
+
+from rtcorr.core._validation import as_image, as_stack, compute_dtype, positive_int
+from rtcorr.core.errors import DegenerateSubsetWarning, InvalidInputError
+
+__all__ = [
+    "PreparedReferences",
+    "Registration",
+    "RegistrationBatch",
+    "Window",
+    "prepare_references",
+    "register",
+    "register_many",
+]
+
+Window = Literal["tukey", "hann"] | None
+FloatArray = NDArray[np.floating[Any]]
+ComplexArray = NDArray[np.complexfloating[Any, Any]]
+
+#: A subset whose windowed contrast is below this fraction of its grey level is
+#: featureless (float32 rounding of a constant subset leaves about 1e-7).
+_FEATURELESS = {4: 1e-5, 8: 1e-11}
+#: A subset more than this fraction of whose pixels sit at its own maximum (or minimum)
+#: grey level is clipped: saturated or black.
+_SATURATED_FRACTION = 0.5
+_NEWTON_TOLERANCE = 1e-3
+_MAX_NEWTON_STEP = 0.5
+
+
+@dataclass(frozen=True)
+class Registration:
+    """The result of registering one pair of subsets.
+
+    Attributes
+    ----------
+    u, v : float
+        Displacement of the pattern from the reference to the current subset, in px:
+        ``u`` along columns (right), ``v`` along rows (down). NaN for a degenerate pair.
+    quality : float
+        Normalised correlation peak of the windowed, zero-mean subsets, in [-1, 1]:
+        1 for identical patterns, about 0 for unrelated ones, 0 for a degenerate pair.
+    """
+
+    u: float
+    v: float
+    quality: float
+
+
+@dataclass(frozen=True)
+class RegistrationBatch:
+    """The results of registering K pairs of subsets.
+
+    Attributes
+    ----------
+    u, v : ndarray, shape (K,)
+        Displacements in px (see :class:`Registration`), in the compute dtype.
+    quality : ndarray, shape (K,)
+        Normalised correlation peaks.
+    """
+
+    u: FloatArray
+    v: FloatArray
+    quality: FloatArray
+
+    def __len__(self) -> int:
+        return int(self.u.shape[0])
+
+
+@dataclass(frozen=True)
+class _Basis:
+    """Windows and frequency vectors for one subset shape and dtype."""
+
+    shape: tuple[int, int]
+    dtype: np.dtype[Any]
+    window: Window
+    wy: FloatArray  # (rows,) window along y, in the compute dtype
+    wx: FloatArray  # (cols,) window along x
+    ikx: NDArray[np.complex128]  # 2πi·kx/Nx for the rfft columns, (cols//2 + 1,)
+    iky: NDArray[np.complex128]  # 2πi·ky/Ny for the rows, (rows,)
+    powers_x: NDArray[np.complex128]  # (cols//2 + 1, 3): Hermitian weight × (1, ikx, ikx²)
+    powers_y: NDArray[np.complex128]  # (3, rows): (1, iky, iky²)
+
+
+#: Taper fraction of each window: the Hann window tapers all of the subset, the default
+#: Tukey window a quarter at each end (Harris 1978).
+_TAPER = {"hann": 1.0, "tukey": 0.5}
+
+
+def _taper(window: Window, n: int, shift: Any = 0.0) -> NDArray[np.float64]:
+    """Window over n samples, centred (n − 1)/2 + shift px, zero outside its support.
+
+    A shifted window is the same continuous function sampled at other points, so a
+    window that follows the pattern sees exactly what the reference window saw.
+    """
+    position = np.arange(n) + 0.5 - np.asarray(shift, dtype=np.float64)[..., None]
+    if window is None:
+        return np.ones(position.shape)
+    phase = position / n
+    edge = np.clip(np.minimum(phase, 1.0 - phase) / (_TAPER[window] / 2), 0.0, 1.0)
+    inside = (phase >= 0.0) & (phase <= 1.0)
+    values: NDArray[np.float64] = np.where(inside, np.sin(0.5 * np.pi * edge) ** 2, 0.0)
+    return values
+
+
+@lru_cache(maxsize=32)
+def _basis(shape: tuple[int, int], dtype: np.dtype[Any], window: Window) -> _Basis:
+    rows, cols = shape
+    wy, wx = _taper(window, rows), _taper(window, cols)
+    half = cols // 2 + 1
+    weight = np.full(half, 2.0)
+    weight[0] = 1.0
+    if cols % 2 == 0:
+        weight[-1] = 1.0
+    ikx = 2j * np.pi * np.arange(half) / cols
+    iky = 2j * np.pi * scipy.fft.fftfreq(rows)
+    return _Basis(
+        shape=shape,
+        dtype=dtype,
+        window=window,
+        wy=wy.astype(dtype),
+        wx=wx.astype(dtype),
+        ikx=ikx,
+        iky=iky,
+        powers_x=np.stack([weight, weight * ikx, weight * ikx**2], axis=-1),
+        powers_y=np.stack([np.ones(rows, dtype=complex), iky, iky**2]),
+    )
+
+
+@dataclass(frozen=True)
+class PreparedReferences:
+    """Reference subsets made ready for registration, to be reused for every frame.
+
+    Made by :func:`prepare_references`; pass it as ``references`` to
+    :func:`register_many`.
+
+    Attributes
+    ----------
+    spectra : ndarray, shape (K, N, N // 2 + 1)
+        Complex conjugates of the half spectra of the windowed, zero-mean subsets.
+    energy : ndarray, shape (K,)
+        Sum of squares of the windowed, zero-mean subsets.
+    degenerate : ndarray of bool, shape (K,)
+        Subsets that cannot be registered (featureless, saturated or not finite).
+    shape : tuple of int
+        Subset shape ``(rows, cols)``.
+    window : {"tukey", "hann", None}
+        Apodisation used.
+    """
+
+    spectra: ComplexArray
+    energy: FloatArray
+    degenerate: NDArray[np.bool_]
+    shape: tuple[int, int]
+    window: Window
+
+    def __len__(self) -> int:
+        return int(self.spectra.shape[0])
+
+    @property
+    def dtype(self) -> np.dtype[Any]:
+        """Float dtype of the computation."""
+        return np.dtype(self.energy.dtype)
+
+
+def _check_window(window: Any) -> Window:
+    if window not in ("tukey", "hann", None):
+        raise InvalidInputError(f"window must be 'tukey', 'hann' or None, got {window!r}")
+    return window  # type: ignore[no-any-return]
+
+
+def _degenerate(stack: FloatArray, energy: FloatArray, basis: _Basis) -> NDArray[np.bool_]:
+    """Flag subsets that are not finite (NaN energy), featureless or clipped."""
+    flat = stack.reshape(stack.shape[0], -1)
+    high = flat.max(axis=1)
+    low = flat.min(axis=1)
+    with np.errstate(invalid="ignore"):
+        scale = np.maximum(np.abs(high), np.abs(low))
+        contrast = np.sqrt(energy / float(basis.wy.sum() * basis.wx.sum()))
+        featureless = ~(contrast > _FEATURELESS[stack.dtype.itemsize] * scale)
+    limit = flat.shape[1] * _SATURATED_FRACTION
+    clipped = (np.count_nonzero(flat == high[:, None], axis=1) > limit) | (
+        np.count_nonzero(flat == low[:, None], axis=1) > limit
+    )
+    bad: NDArray[np.bool_] = featureless | clipped
+    return bad
+
+
+def _windowed_spectra(
+    stack: FloatArray,
+    basis: _Basis,
+    shift_x: NDArray[np.float64] | None = None,
+    shift_y: NDArray[np.float64] | None = None,
+) -> tuple[ComplexArray, FloatArray]:
+    """Half spectra and energies of the zero-mean, windowed subsets.
+
+    With shifts, each subset's window is centred ``(shift_x, shift_y)`` px off the subset
+    centre: a window that moves with the pattern, so that the windowed current subset is
+    the windowed reference subset translated, and the correlation has no bias left.
+    """
+    rows, cols = basis.shape
+    if shift_x is None or shift_y is None:
+        window = np.multiply.outer(basis.wy, basis.wx)[None]
+        total = float(window.sum())
+    else:
+        wy = _taper(basis.window, rows, shift_y).astype(basis.dtype)
+        wx = _taper(basis.window, cols, shift_x).astype(basis.dtype)
+        window = wy[:, :, None] * wx[:, None, :]
+        total = (wy.sum(axis=1) * wx.sum(axis=1))[:, None, None]
+    weighted = stack * window
+    mean = weighted.sum(axis=(1, 2), keepdims=True) / total
+    windowed = weighted - mean * window
+    energy = np.einsum("kij,kij->k", windowed, windowed)
+    spectra: ComplexArray = scipy.fft.rfft2(windowed, axes=(-2, -1))
+    return spectra, energy
+
+
+def _prepare(
+    stack: FloatArray, basis: _Basis
+) -> tuple[ComplexArray, FloatArray, NDArray[np.bool_]]:
+    """Spectra, energies and degeneracy flags of subsets under the centred window."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        spectra, energy = _windowed_spectra(stack, basis)
+        bad = _degenerate(stack, energy, basis)
+    if bad.any():
+        spectra[bad] = 0.0
+        energy[bad] = 0.0
+    return spectra, energy, bad
+
+
+def _integer_peak(
+    cross: ComplexArray, shape: tuple[int, int]
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Locate the maximum of the circular cross-correlation, signed.
+
+    The integer maximum is moved by a three-point parabola along each axis, a start
+    within a few hundredths of a pixel for the Newton refinement (never the answer:
+    parabolic peak fitting is biased, thesis 3.3).
+    """
+    rows, cols = shape
+    correlation = scipy.fft.irfft2(cross, s=shape, axes=(-2, -1))
+    flat = correlation.reshape(correlation.shape[0], -1)
+    index = flat.argmax(axis=1)
+    y, x = np.divmod(index, cols)
+    neighbours = np.stack(
+        [
+            index,
+            y * cols + (x - 1) % cols,
+            y * cols + (x + 1) % cols,
+            ((y - 1) % rows) * cols + x,
+            ((y + 1) % rows) * cols + x,
+        ],
+        axis=1,
+    )
+    c0, left, right, up, down = np.take_along_axis(flat, neighbours, axis=1).T.astype(np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        sub_x = np.clip(np.nan_to_num(0.5 * (left - right) / (left - 2 * c0 + right)), -0.5, 0.5)
+        sub_y = np.clip(np.nan_to_num(0.5 * (up - down) / (up - 2 * c0 + down)), -0.5, 0.5)
+    x = np.where(x > cols // 2, x - cols, x) + sub_x
+    y = np.where(y > rows // 2, y - rows, y) + sub_y
+    return x, y, c0
+
+
+def _refine_peak(
+    cross: ComplexArray,
+    x: NDArray[np.float64],
+    y: NDArray[np.float64],
+    basis: _Basis,
+    steps: int = 8,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Newton iterations to the maximum of the continuous DFT correlation.
+
+    Parameters
+    ----------
+    cross : ndarray, shape (K, rows, cols // 2 + 1)
+        Half cross-power spectra ``conj(F_ref) * F_cur``.
+    x, y : ndarray, shape (K,)
+        Starting points in px, within the peak's basin (half a pixel of the maximum).
+    basis : _Basis
+        Frequency vectors for the subset shape.
+    steps : int, optional
+        Most Newton steps; they stop early once every step is below 1e-3 px (the error
+        left then is some 1e-7 px: Newton converges quadratically).
+
+    Returns
+    -------
+    x, y : ndarray, shape (K,)
+        The maxima, in px.
+    peak : ndarray, shape (K,)
+        The correlation at the maxima, ``sum(ref * cur)`` of the windowed subsets.
+    """
+    norm = 1.0 / (basis.shape[0] * basis.shape[1])
+    powers_x = basis.powers_x.astype(cross.dtype)
+    powers_y = basis.powers_y.astype(cross.dtype)
+    x = np.array(x, dtype=np.float64)
+    y = np.array(y, dtype=np.float64)
+    peak = np.zeros(x.shape)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for _ in range(steps):
+            ex = np.exp(x[:, None] * basis.ikx).astype(cross.dtype)[:, :, None] * powers_x
+            ey = np.exp(y[:, None] * basis.iky).astype(cross.dtype)[:, None, :] * powers_y
+            # Rows: 1, d/dy, d²/dy²; columns: 1, d/dx, d²/dx² of the correlation.
+            moments = np.matmul(ey, np.matmul(cross, ex)).real.astype(np.float64) * norm
+            c, cx, cxx = moments[:, 0, 0], moments[:, 0, 1], moments[:, 0, 2]
+            cy, cxy, cyy = moments[:, 1, 0], moments[:, 1, 1], moments[:, 2, 0]
+            peak = c
+            det = cxx * cyy - cxy * cxy
+            dx = (cxy * cy - cyy * cx) / det
+            dy = (cxy * cx - cxx * cy) / det
+            concave = (cxx < 0) & (det > 0)
+            if not concave.all():
+                # Off the concave cap a Newton step may go anywhere: climb the gradient.
+                climb = 0.25 / np.hypot(cx, cy)
+                dx = np.where(concave, dx, np.nan_to_num(cx * climb))
+                dy = np.where(concave, dy, np.nan_to_num(cy * climb))
+            dx = np.clip(dx, -_MAX_NEWTON_STEP, _MAX_NEWTON_STEP)
+            dy = np.clip(dy, -_MAX_NEWTON_STEP, _MAX_NEWTON_STEP)
+            x += dx
+            y += dy
+            if not np.abs(dx).max(initial=0.0) >= _NEWTON_TOLERANCE and not (
+                np.abs(dy).max(initial=0.0) >= _NEWTON_TOLERANCE
+            ):
+                break
+    return x, y, peak
+
+
+def _quantise(values: NDArray[np.float64], upsample: int) -> NDArray[np.float64]:
+    rounded: NDArray[np.float64] = np.round(values * upsample) / upsample
+    return rounded
+
+
+def _warn_degenerate(bad: NDArray[np.bool_], what: str) -> None:
+    indices = np.flatnonzero(bad)
+    shown = ", ".join(str(i) for i in indices[:10]) + (", ..." if indices.size > 10 else "")
+    warnings.warn(
+        f"{indices.size} of {bad.size} {what} cannot be registered (featureless, saturated "
+        f"or not finite): subsets [{shown}]; their u, v are NaN and quality 0",
+        DegenerateSubsetWarning,
+        stacklevel=3,
+    )
+
+
+def prepare_references(references: Any, *, window: Window = "hann") -> PreparedReferences:
+    """Window and transform reference subsets once, for registering many frames.
+
+    Parameters
+    ----------
+    references : array_like, shape (K, N, N)
+        Reference subsets, any integer or real dtype.
+    window : {"tukey", "hann", None}, optional
+        Apodisation: the weighted mean is removed and a separable window applied.
+        ``"hann"`` (default) tapers all of the subset, down to zero at the edges, so it
+        can follow the pattern inside the subset by a few pixels; ``"tukey"`` tapers a
+        quarter at each end and loses less to noise (about 1.3 instead of 2 times the
+        Cramér–Rao bound) but suits shifts under a pixel, as in :class:`rtcorr.Tracker`;
+        None applies no window (only the mean is removed).
+
+    Returns
+    -------
+    PreparedReferences
+        Spectra, energies and degeneracy flags for :func:`register_many`.
+    """
+    window = _check_window(window)
+    stack = as_stack(references, "references")
+    dtype = compute_dtype(stack)
+    shape = (int(stack.shape[1]), int(stack.shape[2]))
+    basis = _basis(shape, dtype, window)
+    spectra, energy, bad = _prepare(stack.astype(dtype, copy=False), basis)
+    return PreparedReferences(
+        spectra=np.conj(spectra), energy=energy, degenerate=bad, shape=shape, window=window
+    )
+
+
+def register_many(
+    references: Any,
+    currents: Any,
+    *,
+    upsample: int = 100,
+    window: Window = "hann",
+    iterations: int = 2,
+) -> RegistrationBatch:
+    """Register K pairs of subsets at once.
+
+    Parameters
+    ----------
+    references : array_like, shape (K, N, N), or PreparedReferences
+        Reference subsets, or the result of :func:`prepare_references` for them (which
+        then fixes ``window``).
+    currents : array_like, shape (K, N, N)
+        Current subsets, same shape; any integer or real dtype.
+    upsample : int, optional
+        κ: the results are given on a grid of ``1 / upsample`` px (default 100).
+    window : {"tukey", "hann", None}, optional
+        Apodisation, see :func:`prepare_references`. Ignored for prepared references.
+        None gives the plain method (no window, no re-centring), for comparison.
+    iterations : int, optional
+        Re-centring passes (default 2): the window over the current subset is moved to
+        the estimated position and the pair registered again, which removes the bias of
+        a fixed window (each pass cuts the error some 30-fold). 0 gives the plain
+        windowed estimate.
+
+    Returns
+    -------
+    RegistrationBatch
+        ``u``, ``v`` and ``quality``, each shaped (K,). float32 for float32 inputs and
+        integers up to 16 bits, float64 otherwise.
+
+    Warns
+    -----
+    DegenerateSubsetWarning
+        When subsets are featureless, saturated or contain NaN; their ``u``, ``v`` are NaN
+        and their quality 0.
+
+    See Also
+    --------
+    register : one pair.
+    rtcorr.Tracker : whole frames, with the residual bias of a fixed window removed.
+
+    Notes
+    -----
+    The method is described in the module docstring :mod:`rtcorr.core.registration`.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from rtcorr import register_many
+    >>> rng = np.random.default_rng(0)
+    >>> image = rng.normal(size=(80, 80))
+    >>> refs = np.stack([image[8:40, 8:40], image[40:72, 40:72]])
+    >>> curs = np.stack([image[7:39, 8:40], image[40:72, 42:74]])
+    >>> result = register_many(refs, curs)
+    >>> (np.round(result.u, 1) + 0.0).tolist(), (np.round(result.v, 1) + 0.0).tolist()
+    ([0.0, -2.0], [1.0, 0.0])
+    """
+    upsample = positive_int(upsample, "upsample")
+    iterations = _check_iterations(iterations)
+    current = as_stack(currents, "currents")
+    if isinstance(references, PreparedReferences):
+        prepared = references
+    else:
+        reference = as_stack(references, "references")
+        if reference.shape != current.shape:
+            raise InvalidInputError(
+                f"references and currents must have the same shape, got {reference.shape} "
+                f"and {current.shape}"
+            )
+        prepared = prepare_references(reference, window=window)
+    if (len(prepared), *prepared.shape) != current.shape:
+        raise InvalidInputError(
+            f"currents of shape {current.shape} do not match the prepared references of "
+            f"shape {(len(prepared), *prepared.shape)}"
+        )
+    dtype = prepared.dtype
+    basis = _basis(prepared.shape, dtype, prepared.window)
+    stack = current.astype(dtype, copy=False)
+    spectra, energy, bad = _prepare(stack, basis)
+    bad |= prepared.degenerate
+    x, y, peak = _integer_peak(prepared.spectra * spectra, prepared.shape)
+    if upsample > 1:
+        x, y, peak = _refine_peak(prepared.spectra * spectra, x, y, basis)
+        if prepared.window is not None:
+            for _ in range(iterations):
+                spectra, energy = _windowed_spectra(stack, basis, x, y)
+                x, y, peak = _refine_peak(prepared.spectra * spectra, x, y, basis)
+    x, y = _quantise(x, upsample), _quantise(y, upsample)
+    return _batch(x, y, peak, prepared.energy * energy, bad, dtype)
+
+
+def _check_iterations(value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+        raise InvalidInputError(f"iterations must be an integer >= 0, got {value!r}")
+    return int(value)
+
+
+def _batch(
+    x: NDArray[np.float64],
+    y: NDArray[np.float64],
+    peak: NDArray[np.float64],
+    energy_product: FloatArray,
+    bad: NDArray[np.bool_],
+    dtype: np.dtype[Any],
+) -> RegistrationBatch:
+    with np.errstate(divide="ignore", invalid="ignore"):
+        quality = np.where(bad, 0.0, peak / np.sqrt(energy_product))
+    if bad.any():
+        x = np.where(bad, np.nan, x)
+        y = np.where(bad, np.nan, y)
+        _warn_degenerate(bad, "subset pairs")
+    return RegistrationBatch(
+        u=x.astype(dtype), v=y.astype(dtype), quality=np.clip(quality, -1.0, 1.0).astype(dtype)
+    )
+
+
+def register(
+    reference: Any,
+    current: Any,
+    *,
+    upsample: int = 100,
+    window: Window = "hann",
+    iterations: int = 2,
+) -> Registration:
+    """Register one pair of subsets: how far has the pattern moved?
+
+    Parameters
+    ----------
+    reference, current : array_like, shape (rows, cols)
+        Grey subsets of the same shape, any integer or real dtype. Colour images are
+        refused.
+    upsample : int, optional
+        κ: the result is given on a grid of ``1 / upsample`` px (default 100).
+    window : {"tukey", "hann", None}, optional
+        Apodisation, see :func:`prepare_references`.
+    iterations : int, optional
+        Re-centring passes, see :func:`register_many`.
+
+    Returns
+    -------
+    Registration
+        ``u`` (px, right), ``v`` (px, down) with ``current(x + u, y + v) ≈
+        reference(x, y)``, and the normalised correlation peak ``quality``.
+
+    Warns
+    -----
+    DegenerateSubsetWarning
+        When a subset is featureless, saturated or contains NaN (``u``, ``v`` are NaN).
+
+    See Also
+    --------
+    register_many : K pairs at once, much faster than a loop.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from rtcorr import register
+    >>> image = np.random.default_rng(1).normal(size=(64, 96))
+    >>> r = register(image[10:42, 20:52], image[13:45, 19:51])
+    >>> round(r.u, 1), round(r.v, 1)
+    (1.0, -3.0)
+    """
+    ref = as_image(reference, "reference")
+    cur = as_image(current, "current")
+    if ref.shape != cur.shape:
+        raise InvalidInputError(
+            f"reference and current must have the same shape, got {ref.shape} and {cur.shape}"
+        )
+    batch = register_many(
+        ref[None], cur[None], upsample=upsample, window=window, iterations=iterations
+    )
+    return Registration(u=float(batch.u[0]), v=float(batch.v[0]), quality=float(batch.quality[0]))

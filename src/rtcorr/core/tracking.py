@@ -1,0 +1,508 @@
+r"""Tracking points and extensometers through a sequence of frames.
+
+A :class:`Tracker` holds a reference frame and a set of points. Each call to
+:meth:`Tracker.update` measures one frame and returns one :class:`Sample`; the same call
+serves a live camera and a recorded sequence.
+
+How a frame is measured
+-----------------------
+For each point a reference subset of N × N pixels is cut around it once, and its spectrum
+kept. In a frame, the current subset is first cut at the subset's position and registered
+(:mod:`rtcorr.core.registration`). The current subset then follows the estimate: it is cut
+again at the estimate's whole-pixel position and its window moved by the remaining
+fraction of a pixel, and the residual is registered again, until the estimate moves by
+less than a tenth of the output step :math:`1/\kappa` (or ``iterations`` passes). At the
+fixed point the window over the current subset covers exactly the material that the
+reference window covered, so the estimate carries neither the pull towards zero of a fixed
+window nor the loss of overlap. All points of a frame go through each pass together.
+
+Modes (thesis 6.1.2)
+--------------------
+``"small"`` (Eulerian, eq. 6.2)
+    Every frame is compared with the reference frame, starting from the subset's fixed
+    position, so each frame is measured on its own and a bad frame cannot spoil the next.
+    Valid for displacements up to about N/4.
+``"large"`` (Lagrangian, eq. 6.3)
+    The subsets follow the material: each frame starts from the previous frame's
+    estimate, so displacements are limited only by the frame, and between frames by
+    about N/4. A point is compared with the reference frame for as long as the pattern
+    still correlates (``quality >= rereference_below``); when it no longer does, the
+    previous frame becomes that point's reference and its displacement so far is carried,
+    as in eq. 6.3. Rigid motion never triggers this, so it accumulates no error.
+    Positions and displacements are always in reference-frame coordinates.
+
+Reference point
+---------------
+A point on a stationary background (thesis Table 5.1) measures the motion of the camera.
+When one is named, its displacement is subtracted from every other point's; its own
+columns keep its raw motion. Extensometer readings are differences, so the correction
+cancels in them.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
+from numpy.typing import NDArray
+
+from rtcorr.core._validation import as_image, compute_dtype, positive_int
+from rtcorr.core.errors import DegenerateSubsetWarning, InvalidInputError, SubsetOutOfBoundsError
+from rtcorr.core.gauges import Extensometer, Point, Scale, _unique, extensometer_readings
+from rtcorr.core.registration import (
+    Window,
+    _basis,
+    _check_window,
+    _integer_peak,
+    _prepare,
+    _refine_peak,
+    _windowed_spectra,
+)
+
+__all__ = ["Mode", "Sample", "Tracker"]
+
+Mode = Literal["small", "large"]
+Float = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class Sample:
+    """The measurement of one frame.
+
+    Attributes
+    ----------
+    frame : int
+        Frame index.
+    time : float
+        Time stamp in s, NaN when none was given.
+    points : tuple of str
+        Point names, in the order of the arrays.
+    u, v : ndarray, shape (K,)
+        Displacements of the points from the reference frame (``unit``), corrected by
+        the reference point when there is one. NaN where a point is lost.
+    quality : ndarray, shape (K,)
+        Normalised correlation peak of each point, in [-1, 1].
+    x, y : ndarray, shape (K,)
+        Current positions of the points in px, ``reference position + raw displacement``.
+    extensometers : tuple of str
+        Extensometer names, in the order of the arrays below.
+    dx, dy, extension : ndarray, shape (E,)
+        Relative displacement of each extensometer's end and its change of length
+        (``unit``).
+    strain : ndarray, shape (E,)
+        Extension over the reference length.
+    unit : {"px", "mm"}
+        Unit of ``u``, ``v``, ``dx``, ``dy``, ``extension``.
+    """
+
+    frame: int
+    time: float
+    points: tuple[str, ...]
+    u: Float
+    v: Float
+    quality: Float
+    x: Float
+    y: Float
+    extensometers: tuple[str, ...] = ()
+    dx: Float = field(default_factory=lambda: np.zeros(0))
+    dy: Float = field(default_factory=lambda: np.zeros(0))
+    extension: Float = field(default_factory=lambda: np.zeros(0))
+    strain: Float = field(default_factory=lambda: np.zeros(0))
+    unit: str = "px"
+
+    def as_row(self) -> dict[str, float]:
+        """Return the sample as the columns of ``results.csv`` (DESIGN.md), in order.
+
+        Returns
+        -------
+        dict
+            ``frame``, ``time_s``, then ``P_u``, ``P_v``, ``P_quality`` for each point
+            ``P``, then ``E_dx``, ``E_dy``, ``E_extension``, ``E_strain`` for each
+            extensometer ``E``.
+        """
+        row: dict[str, float] = {"frame": self.frame, "time_s": self.time}
+        for k, name in enumerate(self.points):
+            row[f"{name}_u"] = float(self.u[k])
+            row[f"{name}_v"] = float(self.v[k])
+            row[f"{name}_quality"] = float(self.quality[k])
+        for e, name in enumerate(self.extensometers):
+            row[f"{name}_dx"] = float(self.dx[e])
+            row[f"{name}_dy"] = float(self.dy[e])
+            row[f"{name}_extension"] = float(self.extension[e])
+            row[f"{name}_strain"] = float(self.strain[e])
+        return row
+
+
+class Tracker:
+    """Measure points and extensometers frame by frame against a reference frame.
+
+    Parameters
+    ----------
+    reference : array_like, shape (rows, cols)
+        The reference frame, grey, any integer or real dtype.
+    points : sequence of Point
+        The tracked points; each is the centre of an N × N subset that must fit in the
+        frame.
+    extensometers : sequence of Extensometer, optional
+        Extensometers between named points.
+    subset : int, optional
+        N, the subset side in px (default 64). Displacements are averaged over it.
+    upsample : int, optional
+        κ: displacements are given on a grid of ``1 / upsample`` px (default 100).
+    mode : {"small", "large"}, optional
+        Small- or large-displacement mode (see the module notes). Default ``"small"``.
+    reference_point : str, optional
+        Name of a point on a stationary background whose motion is subtracted.
+    scale : Scale or float, optional
+        Pixels per millimetre; when given, lengths are reported in mm.
+    min_quality : float, optional
+        A point whose correlation quality falls below this is lost for that frame
+        (NaN). Default 0.5.
+    rereference_below : float, optional
+        Large mode only: a point whose quality against its reference falls below this
+        takes the previous frame as its new reference. Default 0.8.
+    window : {"tukey", "hann"}, optional
+        Apodisation of the subsets, see :func:`rtcorr.prepare_references`.
+    iterations : int, optional
+        Most re-centring passes per frame after the first estimate (default 4).
+
+    Raises
+    ------
+    SubsetOutOfBoundsError
+        When a point's subset does not fit in the reference frame.
+    InvalidInputError
+        For unknown names, duplicate names or bad values.
+
+    Examples
+    --------
+    >>> from rtcorr import Point, Tracker
+    >>> from rtcorr.core.synthetic import Specimen, Translation
+    >>> specimen = Specimen(motions=[Translation(u=1.25, v=-0.5)])
+    >>> tracker = Tracker(specimen.reference(), [Point("p", 320, 240)])
+    >>> sample = tracker.update(specimen.frame(1))
+    >>> round(float(sample.u[0]), 2), round(float(sample.v[0]), 2)
+    (1.25, -0.5)
+    """
+
+    def __init__(
+        self,
+        reference: Any,
+        points: Sequence[Point],
+        extensometers: Sequence[Extensometer] = (),
+        *,
+        subset: int = 64,
+        upsample: int = 100,
+        mode: Mode = "small",
+        reference_point: str | None = None,
+        scale: Scale | float | None = None,
+        min_quality: float = 0.5,
+        rereference_below: float = 0.8,
+        window: Window = "tukey",
+        iterations: int = 4,
+    ) -> None:
+        image = as_image(reference, "reference")
+        self.subset = positive_int(subset, "subset")
+        if self.subset < 8:
+            raise InvalidInputError(f"subset must be at least 8 px, got {subset}")
+        self.upsample = positive_int(upsample, "upsample")
+        self.iterations = positive_int(iterations, "iterations")
+        if mode not in ("small", "large"):
+            raise InvalidInputError(f"mode must be 'small' or 'large', got {mode!r}")
+        self.mode: Mode = mode
+        window = _check_window(window)
+        if window is None:
+            raise InvalidInputError("the tracker needs a window: use 'tukey' or 'hann'")
+        if not -1.0 <= min_quality <= 1.0 or not -1.0 <= rereference_below <= 1.0:
+            raise InvalidInputError(
+                f"min_quality and rereference_below must lie in [-1, 1], got {min_quality!r} "
+                f"and {rereference_below!r}"
+            )
+        self.min_quality = float(min_quality)
+        self.rereference_below = float(rereference_below)
+        self.scale = scale if isinstance(scale, Scale) or scale is None else Scale(scale)
+
+        self.points = tuple(points)
+        if not self.points:
+            raise InvalidInputError("a tracker needs at least one point")
+        for point in self.points:
+            if not isinstance(point, Point):
+                raise InvalidInputError(f"points must be Point objects, got {point!r}")
+        names = [p.name for p in self.points]
+        _unique(names, "point")
+        self.extensometers = tuple(extensometers)
+        _unique([e.name for e in self.extensometers], "extensometer")
+        index = {name: k for k, name in enumerate(names)}
+        for gauge in self.extensometers:
+            for end in (gauge.a, gauge.b):
+                if end not in index:
+                    raise InvalidInputError(
+                        f"extensometer {gauge.name!r} names point {end!r}, which does not "
+                        f"exist; points are {names}"
+                    )
+        self._ends = np.array(
+            [[index[g.a], index[g.b]] for g in self.extensometers], dtype=np.intp
+        ).reshape(-1, 2)
+        if reference_point is not None and reference_point not in index:
+            raise InvalidInputError(
+                f"reference_point {reference_point!r} is not a point; points are {names}"
+            )
+        self.reference_point = reference_point
+        self._reference_index = None if reference_point is None else index[reference_point]
+
+        self.shape = (int(image.shape[0]), int(image.shape[1]))
+        self.dtype = compute_dtype(image)
+        self._basis = _basis((self.subset, self.subset), self.dtype, window)
+        self._position = np.array([[p.x, p.y] for p in self.points], dtype=np.float64)
+        # Each point's reference: the integer subset centre in the frame it was cut from,
+        # and the point's displacement when that frame was measured (zero for frame 0).
+        self._centre = np.rint(self._position).astype(np.intp)
+        fits = self._fits(self._centre)
+        if not fits.all():
+            bad = [f"{p.name} at ({p.x:g}, {p.y:g})" for p, ok in zip(self.points, fits) if not ok]
+            raise SubsetOutOfBoundsError(
+                f"the {self.subset} px subset of {', '.join(bad)} does not fit in the "
+                f"{self.shape[1]} × {self.shape[0]} px reference frame; move the point at "
+                f"least {self.subset // 2} px from the edges or use a smaller subset"
+            )
+        self._base = np.zeros((len(self.points), 2))
+        spectra, energy, bad = _prepare(self._cut(image, self._centre), self._basis)
+        self._spectra = np.conj(spectra)
+        self._energy = energy
+        if bad.any():
+            names_bad = [n for n, b in zip(names, bad) if b]
+            raise InvalidInputError(
+                f"the reference subsets of {names_bad} are featureless, saturated or not "
+                "finite; place the points on a textured part of the image"
+            )
+        self._last = np.zeros((len(self.points), 2))
+        self._lost = np.zeros(len(self.points), dtype=bool)
+        self._count = 0
+
+    # -- geometry -------------------------------------------------------------------
+
+    def _fits(self, centre: NDArray[np.intp]) -> NDArray[np.bool_]:
+        top_left = centre - self.subset // 2
+        fits: NDArray[np.bool_] = (top_left >= 0).all(axis=1) & (
+            top_left + self.subset <= np.array(self.shape[::-1])
+        ).all(axis=1)
+        return fits
+
+    def _cut(self, frame: NDArray[Any], centre: NDArray[np.intp]) -> NDArray[Any]:
+        """Subsets (K, N, N) centred on integer positions (x, y), in the compute dtype."""
+        n = self.subset
+        windows = sliding_window_view(frame, (n, n))
+        corner = centre - n // 2
+        stack: NDArray[Any] = windows[corner[:, 1], corner[:, 0]].astype(self.dtype)
+        return stack
+
+    # -- measurement ----------------------------------------------------------------
+
+    @property
+    def columns(self) -> list[str]:
+        """Column names of :meth:`Sample.as_row`, in order."""
+        names = ["frame", "time_s"]
+        for p in self.points:
+            names += [f"{p.name}_u", f"{p.name}_v", f"{p.name}_quality"]
+        for e in self.extensometers:
+            names += [f"{e.name}_dx", f"{e.name}_dy", f"{e.name}_extension", f"{e.name}_strain"]
+        return names
+
+    def update(self, frame: Any, *, index: int | None = None, time: float | None = None) -> Sample:
+        """Measure one frame.
+
+        Parameters
+        ----------
+        frame : array_like, shape (rows, cols)
+            The current frame, same shape as the reference.
+        index : int, optional
+            Frame index; by default the count of frames measured so far.
+        time : float, optional
+            Time stamp in s.
+
+        Returns
+        -------
+        Sample
+            Displacements, qualities and extensometer readings of the frame.
+        """
+        image = as_image(frame, "frame")
+        if image.shape != self.shape:
+            raise InvalidInputError(
+                f"frame has shape {image.shape}, the reference {self.shape}; all frames of "
+                "a measurement must have the same size"
+            )
+        relative, quality, lost, stack, centre = self._measure(image)
+        displacement = self._base + relative
+        self._after_frame(displacement, quality, lost, stack, centre)
+        sample = self._sample(displacement, quality, lost, index, time)
+        self._count += 1
+        return sample
+
+    def track(
+        self, frames: Iterable[Any], *, times: Iterable[float] | None = None
+    ) -> Iterator[Sample]:
+        """Measure a sequence of frames lazily, one sample per frame.
+
+        Parameters
+        ----------
+        frames : iterable of array_like
+            Frames, possibly endless (a camera).
+        times : iterable of float, optional
+            Their time stamps.
+
+        Yields
+        ------
+        Sample
+            One per frame, as :meth:`update` returns it.
+        """
+        time_iter = iter(times) if times is not None else None
+        for frame in frames:
+            time = next(time_iter) if time_iter is not None else None
+            yield self.update(frame, time=time)
+
+    def _start(self) -> NDArray[np.intp]:
+        """Whole-pixel offset of each current subset from its reference centre."""
+        if self.mode == "small":
+            return np.zeros((len(self.points), 2), dtype=np.intp)
+        offset: NDArray[np.intp] = np.rint(self._last - self._base).astype(np.intp)
+        return offset
+
+    def _measure(
+        self, image: NDArray[Any]
+    ) -> tuple[Float, Float, NDArray[np.bool_], NDArray[Any], NDArray[np.intp]]:
+        """Measure all points in one frame.
+
+        Returns the displacements relative to each point's reference, the qualities, the
+        lost flags, and the last subsets cut with their integer centres.
+        """
+        basis = self._basis
+        offset = self._start()
+        centre = self._centre + offset
+        inside = self._fits(centre)
+        centre = np.where(inside[:, None], centre, self._centre)
+        stack = self._cut(image, centre)
+        spectra, energy, bad = _prepare(stack, basis)
+        cross = self._spectra * spectra
+        x, y, _ = _integer_peak(cross, basis.shape)
+        x, y, peak = _refine_peak(cross, x, y, basis)
+        estimate = offset + np.stack([x, y], axis=1)
+        # The passes converge geometrically; stop when the next change, predicted from
+        # the ratio of the last two, is below a tenth of the output step.
+        tolerance = 0.1 / self.upsample
+        change = np.full(len(self.points), np.inf)
+        for _ in range(self.iterations):
+            new_offset = np.rint(estimate).astype(np.intp)
+            moved = (new_offset != offset).any(axis=1)
+            if moved.any():
+                offset = new_offset
+                centre = self._centre + offset
+                now_inside = self._fits(centre)
+                inside &= now_inside
+                centre = np.where(now_inside[:, None], centre, self._centre)
+                stack[moved] = self._cut(image, centre[moved])
+            fraction = estimate - offset
+            spectra, energy = _windowed_spectra(stack, basis, fraction[:, 0], fraction[:, 1])
+            # One Newton step per pass: it starts a few thousandths of a pixel from the
+            # new maximum, and the next pass refines it further.
+            x, y, peak = _refine_peak(
+                self._spectra * spectra, fraction[:, 0], fraction[:, 1], basis, steps=1
+            )
+            previous_change = change
+            new_estimate = offset + np.stack([x, y], axis=1)
+            change = np.abs(new_estimate - estimate).max(axis=1)
+            estimate = new_estimate
+            with np.errstate(divide="ignore", invalid="ignore"):
+                # Before two changes are known, assume the slowest contraction allowed.
+                ratio = np.where(np.isinf(previous_change), 0.5, change / previous_change)
+                ratio = np.minimum(ratio, 0.5)
+            predicted = np.where(inside & ~bad, change * ratio / (1.0 - ratio), 0.0)
+            if not np.nanmax(predicted, initial=0.0) >= tolerance:
+                break
+        with np.errstate(divide="ignore", invalid="ignore"):
+            quality = np.clip(peak / np.sqrt(self._energy * energy), -1.0, 1.0)
+        quality = np.where(bad | ~inside, 0.0, np.nan_to_num(quality))
+        lost = bad | ~inside | ~(quality >= self.min_quality)
+        estimate = np.round(estimate * self.upsample) / self.upsample
+        return estimate, quality, lost, stack, centre
+
+    def _after_frame(
+        self,
+        displacement: Float,
+        quality: Float,
+        lost: NDArray[np.bool_],
+        stack: NDArray[Any],
+        centre: NDArray[np.intp],
+    ) -> None:
+        newly_lost = lost & ~self._lost
+        if newly_lost.any():
+            details = ", ".join(
+                f"{self.points[k].name} (quality {quality[k]:.2f})"
+                for k in np.flatnonzero(newly_lost)
+            )
+            warnings.warn(
+                f"frame {self._count}: lost {details}; below min_quality {self.min_quality} "
+                "or out of the frame, reported as NaN until found again",
+                DegenerateSubsetWarning,
+                stacklevel=3,
+            )
+        self._lost = lost
+        if self.mode == "large":
+            self._last = np.where(lost[:, None], self._last, displacement)
+            weak = np.flatnonzero(~lost & (quality < self.rereference_below))
+            if weak.size:
+                self._rereference(weak, stack[weak], centre[weak])
+
+    def _rereference(
+        self, which: NDArray[np.intp], stack: NDArray[Any], centre: NDArray[np.intp]
+    ) -> None:
+        """Make the frame just measured the reference of the points `which` (eq. 6.3).
+
+        The new reference subset is the one last cut for the point, centred on a whole
+        pixel; the point's displacement so far is carried as its base.
+        """
+        spectra, energy, bad = _prepare(stack, self._basis)
+        keep = ~bad
+        which = which[keep]
+        self._spectra[which] = np.conj(spectra[keep])
+        self._energy[which] = energy[keep]
+        self._base[which] = self._last[which]
+        self._centre[which] = centre[keep]
+
+    def _sample(
+        self,
+        displacement: Float,
+        quality: Float,
+        lost: NDArray[np.bool_],
+        index: int | None,
+        time: float | None,
+    ) -> Sample:
+        raw = np.where(lost[:, None], np.nan, displacement)
+        corrected = raw
+        if self._reference_index is not None:
+            corrected = raw - raw[self._reference_index]
+            corrected[self._reference_index] = raw[self._reference_index]
+        a = self._position[self._ends[:, 0]]
+        b = self._position[self._ends[:, 1]]
+        dx, dy, extension, strain = extensometer_readings(
+            a, b, raw[self._ends[:, 0]], raw[self._ends[:, 1]]
+        )
+        factor = 1.0 if self.scale is None else 1.0 / self.scale.px_per_mm
+        return Sample(
+            frame=self._count if index is None else int(index),
+            time=float("nan") if time is None else float(time),
+            points=tuple(p.name for p in self.points),
+            u=corrected[:, 0] * factor,
+            v=corrected[:, 1] * factor,
+            quality=quality,
+            x=self._position[:, 0] + raw[:, 0],
+            y=self._position[:, 1] + raw[:, 1],
+            extensometers=tuple(e.name for e in self.extensometers),
+            dx=dx * factor,
+            dy=dy * factor,
+            extension=extension * factor,
+            strain=strain,
+            unit="px" if self.scale is None else "mm",
+        )

@@ -1,0 +1,160 @@
+"""The tracker on whole frames of the synthetic specimen: accuracy, modes, reference point."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rtcorr import (
+    DegenerateSubsetWarning,
+    Extensometer,
+    InvalidInputError,
+    Point,
+    Scale,
+    SubsetOutOfBoundsError,
+    Tracker,
+)
+from rtcorr.core.synthetic import CameraJitter, Harmonic, Specimen, Translation, UniformStrain
+
+SHAPE = (360, 480)  # rows, cols: non-square, so swapped axes show
+GRID = [Point(f"p{i}", x, y) for i, (x, y) in enumerate(
+    [(x, y) for x in (80.0, 200.0, 330.0, 420.0) for y in (70.0, 180.0, 290.0)]
+)]
+
+
+def _rms(sample, truth_u, truth_v) -> float:
+    return float(np.sqrt(np.mean((sample.u - truth_u) ** 2 + (sample.v - truth_v) ** 2)))
+
+
+def test_rigid_shifts_without_noise() -> None:
+    rng = np.random.default_rng(0)
+    reference = Specimen(SHAPE, seed=1).reference()
+    errors = {100: [], 1000: []}
+    for _ in range(12):
+        u, v = rng.uniform(-2, 2, 2)
+        frame = Specimen(SHAPE, seed=1, motions=[Translation(u=u, v=v)]).frame(1)
+        for upsample in errors:
+            sample = Tracker(reference, GRID, upsample=upsample).update(frame)
+            errors[upsample].append(_rms(sample, u, v) ** 2)
+    assert np.sqrt(np.mean(errors[100])) <= 0.004
+    assert np.sqrt(np.mean(errors[1000])) <= 0.002
+
+
+def test_harmonic_motion_and_extensometer_in_mm() -> None:
+    # Thesis eq. 6.6: y(T) = A sin(2π f T); a rigid motion keeps extensions at zero.
+    specimen = Specimen(SHAPE, seed=2, noise=1.0, motions=[Harmonic(amplitude_v=3.0, frequency=2.0)])
+    points = [Point("a", 100.0, 180.0), Point("b", 380.0, 180.0)]
+    tracker = Tracker(
+        specimen.reference(), points, [Extensometer("e", "a", "b")], scale=Scale(20.0)
+    )
+    for index in range(0, 50, 7):
+        sample = tracker.update(specimen.frame(index), time=index / specimen.fps)
+        truth = 3.0 * np.sin(2 * np.pi * 2.0 * index / specimen.fps)
+        assert sample.unit == "mm"
+        np.testing.assert_allclose(sample.v * 20.0, truth, atol=0.02)
+        assert abs(sample.extension[0] * 20.0) < 0.02
+        assert sample.time == pytest.approx(index / specimen.fps)
+
+
+def test_uniform_strain_is_measured_by_an_extensometer() -> None:
+    strain = 0.004
+    base = Specimen(SHAPE, seed=3)
+    stretched = Specimen(SHAPE, seed=3, motions=[UniformStrain(exx=strain)])
+    points = [Point("a", 100.0, 180.0), Point("b", 380.0, 180.0)]
+    tracker = Tracker(base.reference(), points, [Extensometer("e", "a", "b")], subset=48)
+    sample = tracker.update(stretched.frame(1))
+    assert sample.strain[0] == pytest.approx(strain, abs=2e-5)
+    row = sample.as_row()
+    assert list(row) == tracker.columns
+    assert list(row)[:5] == ["frame", "time_s", "a_u", "a_v", "a_quality"]
+    assert list(row)[-4:] == ["e_dx", "e_dy", "e_extension", "e_strain"]
+
+
+def test_reference_point_removes_camera_motion() -> None:
+    jitter = CameraJitter(amplitude=1.0, seed=4)
+    specimen = Specimen(SHAPE, seed=4, motions=[jitter])
+    points = [Point("fixed", 80.0, 80.0), Point("p", 300.0, 250.0)]
+    tracker = Tracker(specimen.reference(), points, reference_point="fixed")
+    for index in (3, 10, 17):
+        sample = tracker.update(specimen.frame(index))
+        shake = specimen.displacement(np.array(0.0), np.array(0.0), index / specimen.fps)
+        assert abs(sample.u[1]) < 0.005 and abs(sample.v[1]) < 0.005
+        # The reference point keeps its raw motion: the camera's.
+        assert sample.u[0] == pytest.approx(float(shake[0]), abs=0.005)
+        assert sample.v[0] == pytest.approx(float(shake[1]), abs=0.005)
+
+
+def test_large_mode_follows_80_frames_of_motion_without_drift() -> None:
+    specimen = Specimen(SHAPE, seed=5, motions=[Translation(velocity_u=1.5 * 100, velocity_v=0.4 * 100)])
+    points = [Point("p", 100.0, 150.0), Point("q", 140.0, 220.0)]
+    small = Tracker(specimen.reference(), points, mode="small")
+    large = Tracker(specimen.reference(), points, mode="large")
+    for index in range(1, 81):
+        sample = large.update(specimen.frame(index))
+    assert sample.u == pytest.approx(np.full(2, 120.0), abs=0.05)
+    assert sample.v == pytest.approx(np.full(2, 32.0), abs=0.05)
+    # Current positions are reference positions plus the displacement.
+    assert sample.x[0] == pytest.approx(220.0, abs=0.05)
+    # The small mode cannot follow 120 px with 64 px subsets: it reports the loss.
+    with pytest.warns(DegenerateSubsetWarning, match="lost"):
+        far = small.update(specimen.frame(80))
+    assert np.isnan(far.u).all()
+
+
+def test_large_mode_rereferences_under_strain() -> None:
+    # 8 % of stretch decorrelates a 64 px subset 200 px from the centre; the point is
+    # handed over to newer references and still measured to a few hundredths.
+    frames = 40
+    specimen = Specimen(SHAPE, seed=6, motions=[UniformStrain(exx_rate=0.08 * 100 / frames)])
+    point = Point("p", 420.0, 180.0)
+    tracker = Tracker(specimen.reference(), [point], mode="large", rereference_below=0.97)
+    for index in range(1, frames + 1):
+        sample = tracker.update(specimen.frame(index))
+    truth = specimen.displacement(np.array(point.x), np.array(point.y), frames / specimen.fps)
+    assert sample.u[0] == pytest.approx(float(truth[0]), abs=0.05)
+    assert tracker._base[0, 0] != 0.0  # it did re-reference
+
+
+def test_lost_points_are_nan_not_carried() -> None:
+    specimen = Specimen(SHAPE, seed=7)
+    reference = specimen.reference()
+    tracker = Tracker(reference, [GRID[0], GRID[3]])
+    blank = reference.copy()
+    blank[:, :150] = 128
+    with pytest.warns(DegenerateSubsetWarning, match=r"frame 0: lost p0 \(quality"):
+        sample = tracker.update(blank)
+    assert np.isnan(sample.u[0]) and sample.quality[0] < 0.5
+    assert sample.u[1] == pytest.approx(0.0, abs=1e-9)
+    assert sample.v[1] == pytest.approx(0.0, abs=1e-9)
+    again = tracker.update(reference)
+    assert again.u[0] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_construction_errors_say_what_to_do() -> None:
+    reference = Specimen(SHAPE, seed=8).reference()
+    with pytest.raises(SubsetOutOfBoundsError, match=r"subset of edge at \(10, 100\) does not fit"):
+        Tracker(reference, [Point("edge", 10.0, 100.0)])
+    with pytest.raises(InvalidInputError, match="names point 'zz', which does not exist"):
+        Tracker(reference, [Point("a", 100.0, 100.0)], [Extensometer("e", "a", "zz")])
+    with pytest.raises(InvalidInputError, match="two points are named 'a'"):
+        Tracker(reference, [Point("a", 100.0, 100.0), Point("a", 200.0, 100.0)])
+    with pytest.raises(InvalidInputError, match="reference_point 'b' is not a point"):
+        Tracker(reference, [Point("a", 100.0, 100.0)], reference_point="b")
+    with pytest.raises(InvalidInputError, match="mode must be 'small' or 'large', got 'huge'"):
+        Tracker(reference, [Point("a", 100.0, 100.0)], mode="huge")  # type: ignore[arg-type]
+    flat = np.full(SHAPE, 90, dtype=np.uint8)
+    with pytest.raises(InvalidInputError, match="featureless, saturated"):
+        Tracker(flat, [Point("a", 100.0, 100.0)])
+    tracker = Tracker(reference, [Point("a", 100.0, 100.0)])
+    with pytest.raises(InvalidInputError, match=r"frame has shape \(10, 10\)"):
+        tracker.update(np.zeros((10, 10)))
+
+
+def test_track_is_a_lazy_generator_over_an_endless_source() -> None:
+    specimen = Specimen(SHAPE, seed=9, motions=[Harmonic(amplitude_u=1.0, frequency=5.0)])
+    tracker = Tracker(specimen.reference(), [Point("p", 240.0, 180.0)])
+    samples = tracker.track(specimen.frames(), times=(i / specimen.fps for i in range(10**9)))
+    for index, sample in zip(range(5), samples, strict=False):
+        assert sample.frame == index
+        truth = np.sin(2 * np.pi * 5.0 * index / specimen.fps)
+        assert sample.u[0] == pytest.approx(truth, abs=0.005)
