@@ -19,7 +19,8 @@ def test_extensometer_formulas() -> None:
     da = np.array([[1.0, 0.5]])
     db = np.array([[4.0, -0.5]])
     dx, dy, extension, strain = extensometer_readings(a, b, da, db)
-    assert dx[0] == 3.0 and dy[0] == -1.0
+    assert dx[0] == 3.0
+    assert dy[0] == -1.0
     expected = math.hypot(300 + 3.0, -1.0) - 300.0
     assert extension[0] == pytest.approx(expected, rel=1e-12)
     assert strain[0] == pytest.approx(expected / 300.0, rel=1e-12)
@@ -40,7 +41,8 @@ def test_a_rigid_translation_gives_zero_extension(
     b = a + length * np.array([[math.cos(angle), math.sin(angle)]])
     d = np.array([[u, v]])
     dx, dy, extension, strain = extensometer_readings(a, b, d, d)
-    assert dx[0] == 0 and dy[0] == 0
+    assert dx[0] == 0
+    assert dy[0] == 0
     assert abs(extension[0]) < 1e-9 * max(1.0, length)
     assert abs(strain[0]) < 1e-9
 

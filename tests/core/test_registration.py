@@ -162,8 +162,11 @@ def test_degenerate_subsets_give_nan_and_a_warning(pattern: np.ndarray) -> None:
     saturated_refs = np.stack([good, saturated])
     with pytest.warns(DegenerateSubsetWarning, match=r"3 of 4 subset pairs .*\[1, 2, 3\]"):
         result = register_many(refs, curs)
-    assert result.u[0] == 0 and result.v[0] == 0 and result.quality[0] > 0.99
-    assert np.isnan(result.u[1:]).all() and np.isnan(result.v[1:]).all()
+    assert result.u[0] == 0
+    assert result.v[0] == 0
+    assert result.quality[0] > 0.99
+    assert np.isnan(result.u[1:]).all()
+    assert np.isnan(result.v[1:]).all()
     assert (result.quality[1:] == 0).all()
     assert np.mean(saturated >= 255) > 0.5
     with pytest.warns(DegenerateSubsetWarning, match=r"1 of 2"):

@@ -17,9 +17,12 @@ from rtcorr import (
 from rtcorr.core.synthetic import CameraJitter, Harmonic, Specimen, Translation, UniformStrain
 
 SHAPE = (360, 480)  # rows, cols: non-square, so swapped axes show
-GRID = [Point(f"p{i}", x, y) for i, (x, y) in enumerate(
-    [(x, y) for x in (80.0, 200.0, 330.0, 420.0) for y in (70.0, 180.0, 290.0)]
-)]
+GRID = [
+    Point(f"p{i}", x, y)
+    for i, (x, y) in enumerate(
+        [(x, y) for x in (80.0, 200.0, 330.0, 420.0) for y in (70.0, 180.0, 290.0)]
+    )
+]
 
 
 def _rms(sample, truth_u, truth_v) -> float:
@@ -42,7 +45,9 @@ def test_rigid_shifts_without_noise() -> None:
 
 def test_harmonic_motion_and_extensometer_in_mm() -> None:
     # Thesis eq. 6.6: y(T) = A sin(2π f T); a rigid motion keeps extensions at zero.
-    specimen = Specimen(SHAPE, seed=2, noise=1.0, motions=[Harmonic(amplitude_v=3.0, frequency=2.0)])
+    specimen = Specimen(
+        SHAPE, seed=2, noise=1.0, motions=[Harmonic(amplitude_v=3.0, frequency=2.0)]
+    )
     points = [Point("a", 100.0, 180.0), Point("b", 380.0, 180.0)]
     tracker = Tracker(
         specimen.reference(), points, [Extensometer("e", "a", "b")], scale=Scale(20.0)
@@ -78,14 +83,17 @@ def test_reference_point_removes_camera_motion() -> None:
     for index in (3, 10, 17):
         sample = tracker.update(specimen.frame(index))
         shake = specimen.displacement(np.array(0.0), np.array(0.0), index / specimen.fps)
-        assert abs(sample.u[1]) < 0.005 and abs(sample.v[1]) < 0.005
+        assert abs(sample.u[1]) < 0.005
+        assert abs(sample.v[1]) < 0.005
         # The reference point keeps its raw motion: the camera's.
         assert sample.u[0] == pytest.approx(float(shake[0]), abs=0.005)
         assert sample.v[0] == pytest.approx(float(shake[1]), abs=0.005)
 
 
 def test_large_mode_follows_80_frames_of_motion_without_drift() -> None:
-    specimen = Specimen(SHAPE, seed=5, motions=[Translation(velocity_u=1.5 * 100, velocity_v=0.4 * 100)])
+    specimen = Specimen(
+        SHAPE, seed=5, motions=[Translation(velocity_u=1.5 * 100, velocity_v=0.4 * 100)]
+    )
     points = [Point("p", 100.0, 150.0), Point("q", 140.0, 220.0)]
     small = Tracker(specimen.reference(), points, mode="small")
     large = Tracker(specimen.reference(), points, mode="large")
@@ -123,7 +131,8 @@ def test_lost_points_are_nan_not_carried() -> None:
     blank[:, :150] = 128
     with pytest.warns(DegenerateSubsetWarning, match=r"frame 0: lost p0 \(quality"):
         sample = tracker.update(blank)
-    assert np.isnan(sample.u[0]) and sample.quality[0] < 0.5
+    assert np.isnan(sample.u[0])
+    assert sample.quality[0] < 0.5
     assert sample.u[1] == pytest.approx(0.0, abs=1e-9)
     assert sample.v[1] == pytest.approx(0.0, abs=1e-9)
     again = tracker.update(reference)

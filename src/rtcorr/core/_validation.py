@@ -46,9 +46,7 @@ def as_image(array: Any, name: str) -> NDArray[Any]:
     image = np.asarray(array)
     _check_dtype(image, name)
     if image.ndim == 3 and image.shape[-1] in (3, 4):
-        raise InvalidInputError(
-            f"{name} is a colour image of shape {image.shape}; {_COLOUR_HINT}"
-        )
+        raise InvalidInputError(f"{name} is a colour image of shape {image.shape}; {_COLOUR_HINT}")
     if image.ndim != 2:
         raise InvalidInputError(
             f"{name} must be a 2-D grey image indexed [row, col], got shape {image.shape}"

@@ -1,4 +1,4 @@
-"""Virtual gauges: tracked points, extensometers and the pixel-to-millimetre scale.
+r"""Virtual gauges: tracked points, extensometers and the pixel-to-millimetre scale.
 
 The formulas are the contract of DESIGN.md. An extensometer from point ``a`` to point
 ``b``, with reference positions :math:`\\mathbf{a}, \\mathbf{b}` and displacements
@@ -32,8 +32,7 @@ __all__ = ["Extensometer", "Point", "Scale", "extensometer_readings"]
 def _check_name(name: Any, what: str) -> str:
     if not isinstance(name, str) or not name or any(c in name for c in ",=\n\r\t "):
         raise InvalidInputError(
-            f"{what} name must be a non-empty string without spaces, commas or '=', "
-            f"got {name!r}"
+            f"{what} name must be a non-empty string without spaces, commas or '=', got {name!r}"
         )
     return name
 
@@ -146,10 +145,8 @@ def extensometer_readings(
     b: NDArray[np.float64],
     displacement_a: NDArray[np.float64],
     displacement_b: NDArray[np.float64],
-) -> tuple[
-    NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]
-]:
-    """Readings of extensometers from their end points' positions and displacements.
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Compute extensometer readings from their end points' positions and displacements.
 
     Parameters
     ----------

@@ -176,8 +176,8 @@ def _basis(shape: tuple[int, int], dtype: np.dtype[Any], window: Window) -> _Bas
     weight[0] = 1.0
     if cols % 2 == 0:
         weight[-1] = 1.0
-    ikx = 2j * np.pi * np.arange(half) / cols
-    iky = 2j * np.pi * scipy.fft.fftfreq(rows)
+    ikx = (2j * np.pi * np.arange(half) / cols).astype(np.complex128)
+    iky = (2j * np.pi * scipy.fft.fftfreq(rows)).astype(np.complex128)
     return _Basis(
         shape=shape,
         dtype=dtype,
@@ -563,7 +563,7 @@ def register(
     window: Window = "hann",
     iterations: int = 2,
 ) -> Registration:
-    """Register one pair of subsets: how far has the pattern moved?
+    """Register one pair of subsets: find how far the pattern has moved.
 
     Parameters
     ----------

@@ -262,18 +262,22 @@ class Tracker:
         self._centre = np.rint(self._position).astype(np.intp)
         fits = self._fits(self._centre)
         if not fits.all():
-            bad = [f"{p.name} at ({p.x:g}, {p.y:g})" for p, ok in zip(self.points, fits) if not ok]
+            outside = [
+                f"{p.name} at ({p.x:g}, {p.y:g})"
+                for p, ok in zip(self.points, fits, strict=True)
+                if not ok
+            ]
             raise SubsetOutOfBoundsError(
-                f"the {self.subset} px subset of {', '.join(bad)} does not fit in the "
+                f"the {self.subset} px subset of {', '.join(outside)} does not fit in the "
                 f"{self.shape[1]} × {self.shape[0]} px reference frame; move the point at "
                 f"least {self.subset // 2} px from the edges or use a smaller subset"
             )
         self._base = np.zeros((len(self.points), 2))
-        spectra, energy, bad = _prepare(self._cut(image, self._centre), self._basis)
+        spectra, energy, degenerate = _prepare(self._cut(image, self._centre), self._basis)
         self._spectra = np.conj(spectra)
         self._energy = energy
-        if bad.any():
-            names_bad = [n for n, b in zip(names, bad) if b]
+        if degenerate.any():
+            names_bad = [n for n, b in zip(names, degenerate, strict=True) if b]
             raise InvalidInputError(
                 f"the reference subsets of {names_bad} are featureless, saturated or not "
                 "finite; place the points on a textured part of the image"
@@ -286,9 +290,10 @@ class Tracker:
 
     def _fits(self, centre: NDArray[np.intp]) -> NDArray[np.bool_]:
         top_left = centre - self.subset // 2
-        fits: NDArray[np.bool_] = (top_left >= 0).all(axis=1) & (
-            top_left + self.subset <= np.array(self.shape[::-1])
-        ).all(axis=1)
+        fits: NDArray[np.bool_] = np.logical_and(
+            (top_left >= 0).all(axis=1),
+            (top_left + self.subset <= np.array(self.shape[::-1])).all(axis=1),
+        )
         return fits
 
     def _cut(self, frame: NDArray[Any], centre: NDArray[np.intp]) -> NDArray[Any]:
@@ -388,7 +393,7 @@ class Tracker:
         cross = self._spectra * spectra
         x, y, _ = _integer_peak(cross, basis.shape)
         x, y, peak = _refine_peak(cross, x, y, basis)
-        estimate = offset + np.stack([x, y], axis=1)
+        estimate: Float = np.stack([x, y], axis=1) + offset
         # The passes converge geometrically; stop when the next change, predicted from
         # the ratio of the last two, is below a tenth of the output step.
         tolerance = 0.1 / self.upsample
@@ -400,10 +405,10 @@ class Tracker:
                 offset = new_offset
                 centre = self._centre + offset
                 now_inside = self._fits(centre)
-                inside &= now_inside
+                inside = inside & now_inside
                 centre = np.where(now_inside[:, None], centre, self._centre)
                 stack[moved] = self._cut(image, centre[moved])
-            fraction = estimate - offset
+            fraction: Float = estimate - offset
             spectra, energy = _windowed_spectra(stack, basis, fraction[:, 0], fraction[:, 1])
             # One Newton step per pass: it starts a few thousandths of a pixel from the
             # new maximum, and the next pass refines it further.
@@ -411,7 +416,7 @@ class Tracker:
                 self._spectra * spectra, fraction[:, 0], fraction[:, 1], basis, steps=1
             )
             previous_change = change
-            new_estimate = offset + np.stack([x, y], axis=1)
+            new_estimate: Float = np.stack([x, y], axis=1) + offset
             change = np.abs(new_estimate - estimate).max(axis=1)
             estimate = new_estimate
             with np.errstate(divide="ignore", invalid="ignore"):
@@ -424,9 +429,9 @@ class Tracker:
         with np.errstate(divide="ignore", invalid="ignore"):
             quality = np.clip(peak / np.sqrt(self._energy * energy), -1.0, 1.0)
         quality = np.where(bad | ~inside, 0.0, np.nan_to_num(quality))
-        lost = bad | ~inside | ~(quality >= self.min_quality)
-        estimate = np.round(estimate * self.upsample) / self.upsample
-        return estimate, quality, lost, stack, centre
+        lost: NDArray[np.bool_] = bad | ~inside | ~(quality >= self.min_quality)
+        rounded: Float = np.round(estimate * self.upsample) / self.upsample
+        return rounded, quality, lost, stack, centre
 
     def _after_frame(
         self,

@@ -1,0 +1,32 @@
+# rtcorr — `make demo` and `make test` work on a fresh machine with Python 3.11.
+PYTHON ?= python3.11
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: install demo test lint bench clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e ".[all]"
+	touch $(STAMP)
+
+install: $(STAMP)  ## create .venv with the package and all its extras
+
+demo: install  ## measure the simulated specimen in harmonic motion, next to the truth
+	$(BIN)/rtcorr demo
+
+lint: install  ## ruff (with numpydoc docstrings), strict mypy on the core, import layers
+	$(BIN)/ruff check src tests benchmarks
+	$(BIN)/mypy
+	$(BIN)/lint-imports
+
+test: lint  ## everything: lint, then the whole test suite with doctests
+	$(BIN)/pytest
+
+bench: install  ## speed and accuracy against scikit-image, in the same run
+	$(BIN)/python benchmarks/bench_registration.py
+	$(BIN)/python benchmarks/bench_accuracy.py
+
+clean:
+	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache .hypothesis .import_linter_cache
