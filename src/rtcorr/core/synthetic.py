@@ -744,7 +744,10 @@ def _check_shape(shape: Any) -> tuple[int, int]:
 
 
 def _positive(value: float, name: str, *, allow_zero: bool = False) -> float:
-    number = float(value)
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise InvalidInputError(f"{name} must be a number, got {value!r}") from None
     ok = number >= 0 if allow_zero else number > 0
     if not (ok and math.isfinite(number)):
         bound = ">= 0" if allow_zero else "> 0"
