@@ -65,6 +65,8 @@ import numpy as np
 import scipy.fft
 from numpy.typing import NDArray
 
+from rtcorr.core import _fft
+from rtcorr.core._fft import backend as fft_backend
 from rtcorr.core._validation import as_image, as_stack, compute_dtype, positive_int
 from rtcorr.core.errors import DegenerateSubsetWarning, InvalidInputError
 
@@ -146,9 +148,10 @@ class _Basis:
     powers_y: NDArray[np.complex128]  # (3, rows): (1, iky, iky²)
 
 
-#: Taper fraction of each window: the Hann window tapers all of the subset, the default
-#: Tukey window a quarter at each end (Harris 1978).
-_TAPER = {"hann": 1.0, "tukey": 0.5}
+#: Fraction of the subset under the taper: the Hann window tapers all of it, the Tukey
+#: window a tenth at each end (Harris 1978). The flatter the window, the less noise it
+#: lets through; the tracker, whose windows move by under half a pixel, uses the Tukey.
+_TAPER = {"hann": 1.0, "tukey": 0.2}
 
 
 def _taper(window: Window, n: int, shift: Any = 0.0) -> NDArray[np.float64]:
@@ -275,7 +278,7 @@ def _windowed_spectra(
     mean = weighted.sum(axis=(1, 2), keepdims=True) / total
     windowed = weighted - mean * window
     energy = np.einsum("kij,kij->k", windowed, windowed)
-    spectra: ComplexArray = scipy.fft.rfft2(windowed, axes=(-2, -1))
+    spectra: ComplexArray = _fft.rfft2(windowed)
     return spectra, energy
 
 
@@ -302,7 +305,7 @@ def _integer_peak(
     parabolic peak fitting is biased, thesis 3.3).
     """
     rows, cols = shape
-    correlation = scipy.fft.irfft2(cross, s=shape, axes=(-2, -1))
+    correlation = _fft.irfft2(cross, shape)
     flat = correlation.reshape(correlation.shape[0], -1)
     index = flat.argmax(axis=1)
     y, x = np.divmod(index, cols)
@@ -415,8 +418,9 @@ def prepare_references(references: Any, *, window: Window = "hann") -> PreparedR
         Apodisation: the weighted mean is removed and a separable window applied.
         ``"hann"`` (default) tapers all of the subset, down to zero at the edges, so it
         can follow the pattern inside the subset by a few pixels; ``"tukey"`` tapers a
-        quarter at each end and loses less to noise (about 1.3 instead of 2 times the
-        Cramér–Rao bound) but suits shifts under a pixel, as in :class:`rtcorr.Tracker`;
+        tenth at each end and lets less noise through (some 1.2 instead of 2 times the
+        Cramér–Rao bound) but suits windows moved by under a pixel, as in
+        :class:`rtcorr.Tracker`;
         None applies no window (only the mean is removed).
 
     Returns
@@ -521,8 +525,11 @@ def register_many(
     bad |= prepared.degenerate
     x, y, peak = _integer_peak(prepared.spectra * spectra, prepared.shape)
     if upsample > 1:
-        x, y, peak = _refine_peak(prepared.spectra * spectra, x, y, basis)
-        if prepared.window is not None:
+        if prepared.window is None or iterations == 0:
+            x, y, peak = _refine_peak(prepared.spectra * spectra, x, y, basis)
+        else:
+            # The fixed window is biased anyway: the peak of the first pass only places
+            # the window of the second, where Newton starts.
             for _ in range(iterations):
                 spectra, energy = _windowed_spectra(stack, basis, x, y)
                 x, y, peak = _refine_peak(prepared.spectra * spectra, x, y, basis)

@@ -65,6 +65,15 @@ from rtcorr.core.registration import (
 
 __all__ = ["Mode", "Sample", "Tracker"]
 
+#: Error left after an aligned pass, as a fraction of the error before it (measured
+#: 0.01-0.03 with the Tukey window; taken with margin).
+_CONTRACTION = 0.05
+#: The re-centring settles to some 1e-4 px; asking for less only spends passes.
+_FLOOR = 2e-4
+#: Newton steps in the first aligned pass (which starts up to half a pixel from the
+#: peak) and in the later ones (which start a few hundredths from it).
+_NEWTON_STEPS = (4, 2)
+
 Mode = Literal["small", "large"]
 Float = NDArray[np.float64]
 
@@ -391,14 +400,11 @@ class Tracker:
         stack = self._cut(image, centre)
         spectra, energy, bad = _prepare(stack, basis)
         cross = self._spectra * spectra
-        x, y, _ = _integer_peak(cross, basis.shape)
-        x, y, peak = _refine_peak(cross, x, y, basis)
+        # The first pass, under a fixed window, only places the window of the second.
+        x, y, peak = _integer_peak(cross, basis.shape)
         estimate: Float = np.stack([x, y], axis=1) + offset
-        # The passes converge geometrically; stop when the next change, predicted from
-        # the ratio of the last two, is below a tenth of the output step.
-        tolerance = 0.1 / self.upsample
-        change = np.full(len(self.points), np.inf)
-        for _ in range(self.iterations):
+        floor = max(0.1 / self.upsample, _FLOOR)
+        for iteration in range(self.iterations):
             new_offset = np.rint(estimate).astype(np.intp)
             moved = (new_offset != offset).any(axis=1)
             if moved.any():
@@ -410,21 +416,19 @@ class Tracker:
                 stack[moved] = self._cut(image, centre[moved])
             fraction: Float = estimate - offset
             spectra, energy = _windowed_spectra(stack, basis, fraction[:, 0], fraction[:, 1])
-            # One Newton step per pass: it starts a few thousandths of a pixel from the
-            # new maximum, and the next pass refines it further.
             x, y, peak = _refine_peak(
-                self._spectra * spectra, fraction[:, 0], fraction[:, 1], basis, steps=1
+                self._spectra * spectra,
+                fraction[:, 0],
+                fraction[:, 1],
+                basis,
+                steps=_NEWTON_STEPS[min(iteration, 1)],
             )
-            previous_change = change
             new_estimate: Float = np.stack([x, y], axis=1) + offset
-            change = np.abs(new_estimate - estimate).max(axis=1)
+            change = np.where(inside & ~bad, np.abs(new_estimate - estimate).max(axis=1), 0.0)
             estimate = new_estimate
-            with np.errstate(divide="ignore", invalid="ignore"):
-                # Before two changes are known, assume the slowest contraction allowed.
-                ratio = np.where(np.isinf(previous_change), 0.5, change / previous_change)
-                ratio = np.minimum(ratio, 0.5)
-            predicted = np.where(inside & ~bad, change * ratio / (1.0 - ratio), 0.0)
-            if not np.nanmax(predicted, initial=0.0) >= tolerance:
+            # Each aligned pass cuts the error of the last some 30-fold: stop once the
+            # error left, predicted from the last change, is below a tenth of 1/κ.
+            if iteration >= 1 and not np.nanmax(change, initial=0.0) * _CONTRACTION >= floor:
                 break
         with np.errstate(divide="ignore", invalid="ignore"):
             quality = np.clip(peak / np.sqrt(self._energy * energy), -1.0, 1.0)
