@@ -9,8 +9,9 @@ subsets are measured
   scikit-image on zero-mean Hann-windowed subsets, ``rtcorr.register_many``), and
 - on whole frames by ``rtcorr.Tracker``, which re-centres the current subset.
 
-For each method it prints the mean error (bias) and the RMS error of the displacement
-vector, over ``u`` and ``v`` together, and the Cramér–Rao bound of the same subsets:
+For each method it prints the mean error (bias, length of the mean error vector) and the
+RMS error per axis (over ``u`` and ``v`` together: a 1/κ step alone gives 0.29/κ), and
+the Cramér–Rao bound of the same subsets, also per axis:
 ``σ / sqrt(Σ I_x²)`` for ``u`` (``I_y`` for ``v``) with σ the noise of one image (σ² +
 1/12 with 8-bit quantisation), times √2 when the reference frame is as noisy as the
 current one. Then the large-displacement drift and, when ../shared/data is present, the
@@ -42,7 +43,7 @@ SEED = 21
 
 
 def _crb(image: np.ndarray, sigma: float, both_noisy: bool) -> float:
-    """RMS over u and v of the Cramér–Rao bound of the grid subsets of `image`."""
+    """Cramér–Rao bound of the grid subsets of `image`, RMS over u and v (per axis)."""
     gy, gx = np.gradient(image)
     bounds = []
     for p in GRID:
@@ -51,7 +52,7 @@ def _crb(image: np.ndarray, sigma: float, both_noisy: bool) -> float:
         bounds.append(sigma**2 / np.sum(gx[rows, cols] ** 2))
         bounds.append(sigma**2 / np.sum(gy[rows, cols] ** 2))
     factor = 2.0 if both_noisy else 1.0
-    return float(np.sqrt(factor * 2 * np.mean(bounds)))
+    return float(np.sqrt(factor * np.mean(bounds)))
 
 
 def _cut(image: np.ndarray) -> np.ndarray:
@@ -112,7 +113,7 @@ def accuracy_table() -> None:
                         results.setdefault(name, []).append(values - truth)
                 for name, errors in results.items():
                     error = np.concatenate(errors)
-                    rms = float(np.sqrt(np.mean(np.sum(error**2, axis=1))))
+                    rms = float(np.sqrt(np.mean(error**2)))
                     bias = float(np.linalg.norm(error.mean(axis=0)))
                     ref_label = "noisy" if noisy_reference else "clean"
                     print(
@@ -149,7 +150,10 @@ def dic_challenge() -> None:
         command = np.array([[float(x) for x in row] for row in csv.reader(handle)])
     reference = tifffile.imread(folder / "Reference.tif")
     print("\nDIC Challenge 2.0 sample 15, N = 64 subsets in the flat regions, κ = 1000")
-    print(f"{'image':>6} {'points':>6} {'max |err| px':>12} {'mean err px':>11}  skimage plain max/mean")
+    print(
+        f"{'image':>6} {'points':>6} {'max |err| px':>12} {'mean err px':>11}  "
+        "skimage plain max/mean"
+    )
     for j, name in enumerate(["K50", "K100", "K150", "K200", "K250", "K300", "K350", "K400"]):
         v = command[:, 1 + j]
         margin = N // 2 + 12

@@ -9,8 +9,12 @@ For each subset size N, upsampling κ and number K of subsets per frame it times
   upsample_factor=κ, normalization=None)``, the plain method, one pair at a time;
 - ``pairs``: ``rtcorr.register_many`` on the K pairs, with the reference spectra prepared
   once (as for every frame of a measurement) and the default two re-centring passes;
-- ``tracker``: ``rtcorr.Tracker.update`` on a whole 8-bit frame holding K points, which
-  cuts the subsets, follows the pattern and computes everything a sample holds;
+- ``live``: ``rtcorr.Tracker.update`` on whole 8-bit frames holding K points, which
+  cuts the subsets, follows the pattern and computes everything a sample holds, over a
+  sequence in harmonic motion of some 0.1 px per frame, as a camera at a high rate sees
+  it: each point starts from the last frame's estimate;
+- ``cold``: the same over frames shifted at random in [-2, 2] px, so that every frame
+  needs the full search from the correlation peak (the worst case, and the first frame);
 
 and prints registrations per second, the ratio to scikit-image, and the peak memory of
 one rtcorr call (tracemalloc). The frames are the simulated specimen moved by a
@@ -21,6 +25,7 @@ shared machine shows as little as possible; both sides are measured the same way
 from __future__ import annotations
 
 import argparse
+import itertools
 import sys
 import time
 import tracemalloc
@@ -31,11 +36,11 @@ from skimage.registration import phase_cross_correlation
 
 from rtcorr import Point, Tracker, prepare_references, register_many
 from rtcorr.core.registration import fft_backend
-from rtcorr.core.synthetic import Specimen, Translation
+from rtcorr.core.synthetic import Harmonic, Specimen, Translation
 
 
 def _rate(function: Callable[[], object], budget: float, repeats: int = 5) -> float:
-    """Calls per second: the best of `repeats` runs of about `budget` seconds each."""
+    """Return calls per second: the best of `repeats` runs of `budget` seconds in all."""
     function()
     best = np.inf
     for _ in range(repeats):
@@ -78,8 +83,8 @@ def main() -> int:
     counts = (20,) if args.quick else (2, 20, 200)
     print(f"FFT backend: {fft_backend()}")
     print(
-        f"{'N':>4} {'κ':>5} {'K':>4} {'skimage/s':>10} {'pairs/s':>10} {'ratio':>6} "
-        f"{'tracker/s':>10} {'ratio':>6} {'tracker KiB':>11}"
+        f"{'N':>4} {'κ':>5} {'K':>4} {'skimage/s':>10} {'pairs/s':>9} {'ratio':>6} "
+        f"{'live/s':>9} {'ratio':>6} {'cold/s':>9} {'ratio':>6} {'live KiB':>9}"
     )
     tracker_rate: dict[tuple[int, int, int], float] = {}
     for n in sizes:
@@ -88,15 +93,23 @@ def main() -> int:
             cells = int(np.ceil(np.sqrt(count)))
             shape = (max(480, cells * (n + 8) + 16), max(640, cells * (n + 8) + 16))
             reference = Specimen(shape, seed=1).reference()
-            frame = Specimen(shape, seed=1, motions=[Translation(u=0.63, v=-1.37)]).frame(1)
+            motion = Harmonic(amplitude_u=1.5, amplitude_v=-2.0, frequency=1.0)
+            moving = Specimen(shape, seed=1, motions=[motion])
+            live = [moving.frame(index) for index in range(12)]
+            jumps = np.random.default_rng(2).uniform(-2, 2, (6, 2))
+            cold = [
+                Specimen(shape, seed=1, motions=[Translation(u=u, v=v)]).frame(1) for u, v in jumps
+            ]
+            # Back and forth, so that the live sequence never jumps.
+            live += live[-2:0:-1]
+            cold += cold[-2:0:-1]
             points = _points(shape, n, count)
             refs = np.stack([_cut(reference, p, n) for p in points])
-            curs = np.stack([_cut(frame, p, n) for p in points])
+            curs = np.stack([_cut(cold[0], p, n) for p in points])
             for upsample in (10, 100, 1000):
                 if upsample == 1000 and n != 64:
                     continue
                 prepared = prepare_references(refs)
-                tracker = Tracker(reference, points, subset=n, upsample=upsample)
 
                 def scikit(refs=refs, curs=curs, upsample=upsample) -> None:
                     for a, b in zip(refs, curs, strict=True):
@@ -107,22 +120,31 @@ def main() -> int:
                 def pairs(prepared=prepared, curs=curs, upsample=upsample) -> None:
                     register_many(prepared, curs, upsample=upsample)
 
-                def track(tracker=tracker, frame=frame) -> None:
-                    tracker.update(frame)
-
                 budget = args.budget * (0.5 if count == 2 else 1.0)
                 theirs = _rate(scikit, budget) * count
                 ours_pairs = _rate(pairs, budget) * count
-                ours_tracker = _rate(track, budget) * count
-                tracker_rate[(n, upsample, count)] = ours_tracker
+                rates = []
+                for frames in (live, cold):
+                    tracker = Tracker(reference, points, subset=n, upsample=upsample)
+                    sequence = itertools.cycle(frames)
+                    rates.append(
+                        _rate(lambda t=tracker, s=sequence: t.update(next(s)), budget) * count
+                    )
+                tracker = Tracker(reference, points, subset=n, upsample=upsample)
+                tracker.update(live[0])
+                memory = _peak_kib(lambda t=tracker, frame=live[1]: t.update(frame))
+                tracker_rate[(n, upsample, count)] = rates[0]
                 print(
-                    f"{n:4d} {upsample:5d} {count:4d} {theirs:10.0f} {ours_pairs:10.0f} "
-                    f"{ours_pairs / theirs:6.1f} {ours_tracker:10.0f} {ours_tracker / theirs:6.1f} "
-                    f"{_peak_kib(track):11.0f}"
+                    f"{n:4d} {upsample:5d} {count:4d} {theirs:10.0f} {ours_pairs:9.0f} "
+                    f"{ours_pairs / theirs:6.1f} {rates[0]:9.0f} {rates[0] / theirs:6.1f} "
+                    f"{rates[1]:9.0f} {rates[1] / theirs:6.1f} {memory:9.0f}"
                 )
     if (64, 100, 20) in tracker_rate and (64, 1000, 20) in tracker_rate:
         slowdown = tracker_rate[(64, 100, 20)] / tracker_rate[(64, 1000, 20)]
-        print(f"\nN = 64, K = 20: tracker at κ = 1000 is {slowdown:.2f}x slower than at κ = 100")
+        print(
+            f"\nN = 64, K = 20, live: the tracker at κ = 1000 is {slowdown:.2f}x slower "
+            "than at κ = 100"
+        )
     return 0
 
 

@@ -26,7 +26,9 @@ GRID = [
 
 
 def _rms(sample, truth_u, truth_v) -> float:
-    return float(np.sqrt(np.mean((sample.u - truth_u) ** 2 + (sample.v - truth_v) ** 2)))
+    """RMS error per axis, over u and v together (a 1/κ step alone gives 0.29/κ)."""
+    errors = np.concatenate([sample.u - truth_u, sample.v - truth_v])
+    return float(np.sqrt(np.mean(errors**2)))
 
 
 def test_rigid_shifts_without_noise() -> None:
@@ -66,7 +68,9 @@ def test_uniform_strain_is_measured_by_an_extensometer() -> None:
     base = Specimen(SHAPE, seed=3)
     stretched = Specimen(SHAPE, seed=3, motions=[UniformStrain(exx=strain)])
     points = [Point("a", 100.0, 180.0), Point("b", 380.0, 180.0)]
-    tracker = Tracker(base.reference(), points, [Extensometer("e", "a", "b")], subset=48)
+    tracker = Tracker(
+        base.reference(), points, [Extensometer("e", "a", "b")], subset=48, upsample=1000
+    )
     sample = tracker.update(stretched.frame(1))
     assert sample.strain[0] == pytest.approx(strain, abs=2e-5)
     row = sample.as_row()

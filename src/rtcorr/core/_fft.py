@@ -8,7 +8,6 @@ with :func:`scipy.fft.set_backend`. Both give the same numbers to rounding.
 
 from __future__ import annotations
 
-import os
 import threading
 from typing import Any, Literal
 
@@ -26,9 +25,10 @@ __all__ = ["backend", "irfft2", "rfft2", "use"]
 Backend = Literal["pyfftw", "scipy"]
 _choice: dict[str, Backend] = {"backend": "pyfftw" if pyfftw is not None else "scipy"}
 _plans = threading.local()
-#: Below this many samples a second thread costs more than it saves.
-_THREADED = 1 << 16
-_CORES = max(1, min(os.cpu_count() or 1, 4))
+#: One thread: the transforms are small, and FFTW threads compete for the cores with
+#: the threads OpenBLAS keeps spinning after each matrix product (measured: 20 times
+#: slower transforms with two threads on two cores).
+_THREADS = 1
 
 
 def backend() -> Backend:
@@ -65,7 +65,7 @@ def _plan(kind: str, array: NDArray[Any], shape: tuple[int, int]) -> Any:
     key = (kind, array.shape, array.dtype.str, shape)
     plan = cache.get(key)
     if plan is None:
-        threads = _CORES if array.size >= _THREADED else 1
+        threads = _THREADS
         buffer = pyfftw.empty_aligned(array.shape, dtype=array.dtype)
         build = pyfftw.builders.rfft2 if kind == "r2c" else pyfftw.builders.irfft2
         options: dict[str, Any] = {"axes": (-2, -1), "threads": threads}

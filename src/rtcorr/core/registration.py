@@ -75,6 +75,7 @@ __all__ = [
     "Registration",
     "RegistrationBatch",
     "Window",
+    "fft_backend",
     "prepare_references",
     "register",
     "register_many",
@@ -90,7 +91,7 @@ _FEATURELESS = {4: 1e-5, 8: 1e-11}
 #: A subset more than this fraction of whose pixels sit at its own maximum (or minimum)
 #: grey level is clipped: saturated or black.
 _SATURATED_FRACTION = 0.5
-_NEWTON_TOLERANCE = 1e-3
+_NEWTON_TOLERANCE = 1e-2  # px: the step after one of δ is some 0.5·δ², below 1e-4
 _MAX_NEWTON_STEP = 0.5
 
 
@@ -149,9 +150,12 @@ class _Basis:
 
 
 #: Fraction of the subset under the taper: the Hann window tapers all of it, the Tukey
-#: window a tenth at each end (Harris 1978). The flatter the window, the less noise it
-#: lets through; the tracker, whose windows move by under half a pixel, uses the Tukey.
-_TAPER = {"hann": 1.0, "tukey": 0.2}
+#: window 15 % at each end (Harris 1978). A flatter window lets less noise through but
+#: weighs the subset's edges more, where a deformed pattern departs most from a
+#: translation. Measured with the tracker (N = 64): 1.36, 1.22 and 1.16 times the
+#: Cramér–Rao bound at a quarter, 15 % and a tenth at each end, and 1.1, 1.2 and 1.8 %
+#: error under 1 % strain; 15 % is the compromise.
+_TAPER = {"hann": 1.0, "tukey": 0.3}
 
 
 def _taper(window: Window, n: int, shift: Any = 0.0) -> NDArray[np.float64]:
@@ -237,17 +241,21 @@ def _check_window(window: Any) -> Window:
 
 
 def _degenerate(stack: FloatArray, energy: FloatArray, basis: _Basis) -> NDArray[np.bool_]:
-    """Flag subsets that are not finite (NaN energy), featureless or clipped."""
-    flat = stack.reshape(stack.shape[0], -1)
-    high = flat.max(axis=1)
-    low = flat.min(axis=1)
+    """Flag subsets that are not finite (NaN energy), featureless or clipped.
+
+    Clipping is a property of regions, so every other pixel of every other row tells it
+    as well as all of them, at a quarter of the cost.
+    """
+    sample = stack[:, ::2, ::2].reshape(stack.shape[0], -1)
+    high = sample.max(axis=1)
+    low = sample.min(axis=1)
     with np.errstate(invalid="ignore"):
         scale = np.maximum(np.abs(high), np.abs(low))
         contrast = np.sqrt(energy / float(basis.wy.sum() * basis.wx.sum()))
         featureless = ~(contrast > _FEATURELESS[stack.dtype.itemsize] * scale)
-    limit = flat.shape[1] * _SATURATED_FRACTION
-    clipped = (np.count_nonzero(flat == high[:, None], axis=1) > limit) | (
-        np.count_nonzero(flat == low[:, None], axis=1) > limit
+    limit = sample.shape[1] * _SATURATED_FRACTION
+    clipped = (np.count_nonzero(sample == high[:, None], axis=1) > limit) | (
+        np.count_nonzero(sample == low[:, None], axis=1) > limit
     )
     bad: NDArray[np.bool_] = featureless | clipped
     return bad
@@ -267,16 +275,19 @@ def _windowed_spectra(
     """
     rows, cols = basis.shape
     if shift_x is None or shift_y is None:
-        window = np.multiply.outer(basis.wy, basis.wx)[None]
-        total = float(window.sum())
+        wy, wx = basis.wy[None, :], basis.wx[None, :]
+    elif rows == cols:
+        both = _taper(basis.window, rows, np.concatenate([shift_y, shift_x]))
+        wy, wx = np.split(both.astype(basis.dtype), 2)
     else:
         wy = _taper(basis.window, rows, shift_y).astype(basis.dtype)
         wx = _taper(basis.window, cols, shift_x).astype(basis.dtype)
-        window = wy[:, :, None] * wx[:, None, :]
-        total = (wy.sum(axis=1) * wx.sum(axis=1))[:, None, None]
-    weighted = stack * window
-    mean = weighted.sum(axis=(1, 2), keepdims=True) / total
-    windowed = weighted - mean * window
+    # The weighted mean as two matrix-vector products: the window is separable.
+    weighted_sum = (wy[:, None, :] @ (stack @ wx[:, :, None]))[:, 0, 0]
+    mean = weighted_sum / (wy.sum(axis=1) * wx.sum(axis=1))
+    windowed = stack - mean[:, None, None]
+    windowed *= wy[:, :, None]
+    windowed *= wx[:, None, :]
     energy = np.einsum("kij,kij->k", windowed, windowed)
     spectra: ComplexArray = _fft.rfft2(windowed)
     return spectra, energy
@@ -346,8 +357,8 @@ def _refine_peak(
     basis : _Basis
         Frequency vectors for the subset shape.
     steps : int, optional
-        Most Newton steps; they stop early once every step is below 1e-3 px (the error
-        left then is some 1e-7 px: Newton converges quadratically).
+        Most Newton steps; they stop early once every step is below 0.01 px (the error
+        left then is some 5e-5 px: Newton converges quadratically).
 
     Returns
     -------
@@ -417,9 +428,9 @@ def prepare_references(references: Any, *, window: Window = "hann") -> PreparedR
     window : {"tukey", "hann", None}, optional
         Apodisation: the weighted mean is removed and a separable window applied.
         ``"hann"`` (default) tapers all of the subset, down to zero at the edges, so it
-        can follow the pattern inside the subset by a few pixels; ``"tukey"`` tapers a
-        tenth at each end and lets less noise through (some 1.2 instead of 2 times the
-        Cramér–Rao bound) but suits windows moved by under a pixel, as in
+        can follow the pattern inside the subset by a few pixels; ``"tukey"`` tapers 15 %
+        at each end and lets less noise through (some 1.2 instead of 2 times the
+        Cramér–Rao bound) but suits windows moved by about a pixel at most, as in
         :class:`rtcorr.Tracker`;
         None applies no window (only the mean is removed).
 

@@ -57,8 +57,8 @@ from rtcorr.core.registration import (
     Window,
     _basis,
     _check_window,
+    _degenerate,
     _integer_peak,
-    _prepare,
     _refine_peak,
     _windowed_spectra,
 )
@@ -73,9 +73,26 @@ _FLOOR = 2e-4
 #: Newton steps in the first aligned pass (which starts up to half a pixel from the
 #: peak) and in the later ones (which start a few hundredths from it).
 _NEWTON_STEPS = (4, 2)
+#: A point that starts from the last frame must land within this of it (px), without
+#: losing more than `_WARM_DROP` of its quality; otherwise it is searched for afresh.
+_WARM_REACH = 1.0
+_WARM_DROP = 0.1
 
 Mode = Literal["small", "large"]
 Float = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class _Measured:
+    """One frame measured: per point, relative to its own reference."""
+
+    relative: Float  # (K, 2) displacement from the point's reference, unrounded
+    quality: Float  # (K,)
+    lost: NDArray[np.bool_]  # (K,)
+    centre: NDArray[np.intp]  # (K, 2) whole-pixel centres of the last subsets cut
+    window: Float  # (K, 2) window shift of the last pass, beyond the reference's
+    spectra: NDArray[Any]  # (K, N, N//2 + 1) spectra of the last pass
+    energy: NDArray[np.floating[Any]]  # (K,)
 
 
 @dataclass(frozen=True)
@@ -281,8 +298,16 @@ class Tracker:
                 f"{self.shape[1]} × {self.shape[0]} px reference frame; move the point at "
                 f"least {self.subset // 2} px from the edges or use a smaller subset"
             )
+        # Windows are centred on the points themselves, not on the whole pixel that centres
+        # the subset (half a pixel off for an even N): the shift of each window.
+        half = 0.5 if self.subset % 2 == 0 else 0.0
+        self._shift = self._position - self._centre + half
         self._base = np.zeros((len(self.points), 2))
-        spectra, energy, degenerate = _prepare(self._cut(image, self._centre), self._basis)
+        reference_stack = self._cut(image, self._centre)
+        spectra, energy = _windowed_spectra(
+            reference_stack, self._basis, self._shift[:, 0], self._shift[:, 1]
+        )
+        degenerate = _degenerate(reference_stack, energy, self._basis)
         self._spectra = np.conj(spectra)
         self._energy = energy
         if degenerate.any():
@@ -293,6 +318,11 @@ class Tracker:
             )
         self._last = np.zeros((len(self.points), 2))
         self._lost = np.zeros(len(self.points), dtype=bool)
+        # Each point's last displacement from its reference and its quality: the start of
+        # the next frame (NaN: search for it).
+        self._prior = np.full((len(self.points), 2), np.nan)
+        self._velocity = np.zeros((len(self.points), 2))
+        self._quality = np.ones(len(self.points))
         self._count = 0
 
     # -- geometry -------------------------------------------------------------------
@@ -348,10 +378,10 @@ class Tracker:
                 f"frame has shape {image.shape}, the reference {self.shape}; all frames of "
                 "a measurement must have the same size"
             )
-        relative, quality, lost, stack, centre = self._measure(image)
-        displacement = self._base + relative
-        self._after_frame(displacement, quality, lost, stack, centre)
-        sample = self._sample(displacement, quality, lost, index, time)
+        measured = self._measure(image)
+        displacement = self._base + measured.relative
+        sample = self._sample(displacement, measured.quality, measured.lost, index, time)
+        self._after_frame(displacement, measured)
         self._count += 1
         return sample
 
@@ -384,67 +414,128 @@ class Tracker:
         offset: NDArray[np.intp] = np.rint(self._last - self._base).astype(np.intp)
         return offset
 
-    def _measure(
-        self, image: NDArray[Any]
-    ) -> tuple[Float, Float, NDArray[np.bool_], NDArray[Any], NDArray[np.intp]]:
-        """Measure all points in one frame.
+    def _place(self, offset: NDArray[np.intp]) -> tuple[NDArray[np.intp], NDArray[np.bool_]]:
+        """Subset centres for whole-pixel offsets, and which fit in the frame.
 
-        Returns the displacements relative to each point's reference, the qualities, the
-        lost flags, and the last subsets cut with their integer centres.
+        A subset that does not fit is cut at its reference centre instead, and flagged.
         """
-        basis = self._basis
-        offset = self._start()
         centre = self._centre + offset
         inside = self._fits(centre)
-        centre = np.where(inside[:, None], centre, self._centre)
-        stack = self._cut(image, centre)
-        spectra, energy, bad = _prepare(stack, basis)
-        cross = self._spectra * spectra
-        # The first pass, under a fixed window, only places the window of the second.
-        x, y, peak = _integer_peak(cross, basis.shape)
-        estimate: Float = np.stack([x, y], axis=1) + offset
+        placed: NDArray[np.intp] = np.where(inside[:, None], centre, self._centre)
+        return placed, inside
+
+    def _search(
+        self, image: NDArray[Any], which: NDArray[np.intp], offset: NDArray[np.intp]
+    ) -> tuple[Float, NDArray[Any], NDArray[np.bool_], NDArray[np.bool_]]:
+        """First estimates of the points `which` from the integer correlation peak.
+
+        The window is the reference's, fixed over the subset: the estimate is biased and
+        only places the window of the next pass. Returns the estimates, the subsets, and
+        which fit and which are degenerate.
+        """
+        basis = self._basis
+        centre, inside = self._place(offset)
+        stack = self._cut(image, centre[which])
+        shift = self._shift[which]
+        spectra, energy = _windowed_spectra(stack, basis, shift[:, 0], shift[:, 1])
+        bad = _degenerate(stack, energy, basis)
+        x, y, _ = _integer_peak(self._spectra[which] * spectra, basis.shape)
+        estimate: Float = np.stack([x, y], axis=1) + offset[which]
+        return estimate, stack, inside[which], bad
+
+    def _measure(self, image: NDArray[Any]) -> _Measured:
+        """Measure all points in one frame, each relative to its own reference.
+
+        Points start where the last two frames predict them; when one has jumped out of
+        Newton's reach, or has none, it is searched for from the correlation peak.
+        """
+        basis = self._basis
+        count = len(self.points)
         floor = max(0.1 / self.upsample, _FLOOR)
-        for iteration in range(self.iterations):
+        # Smooth motion is predicted to a few thousandths of a pixel from the last two
+        # frames, which spares the second pass.
+        prior = self._prior + self._velocity
+        change = np.full(count, np.inf)
+        if np.isfinite(prior).all():
+            # Every point starts where the last frame left it: one aligned pass, unless
+            # the pattern jumped further than Newton reaches.
+            offset: NDArray[np.intp] = np.rint(prior).astype(np.intp)
+            centre, inside = self._place(offset)
+            stack = self._cut(image, centre)
+            fraction: Float = prior - offset
+            shift = self._shift + fraction
+            spectra, energy = _windowed_spectra(stack, basis, shift[:, 0], shift[:, 1])
+            bad = _degenerate(stack, energy, basis)
+            x, y, peak = _refine_peak(
+                self._spectra * spectra, fraction[:, 0], fraction[:, 1], basis, _NEWTON_STEPS[0]
+            )
+            estimate: Float = np.stack([x, y], axis=1) + offset
+            change = np.abs(estimate - prior).max(axis=1)
+            quality = self._correlation(peak, energy)
+            jumped = ~(change <= _WARM_REACH) | ~(quality >= self._quality - _WARM_DROP)
+            cold = np.flatnonzero(jumped & inside & ~bad)
+        else:
+            offset = np.zeros((count, 2), dtype=np.intp)
+            stack = np.empty((count, *basis.shape), dtype=self.dtype)
+            estimate = np.zeros((count, 2))
+            inside = np.ones(count, dtype=bool)
+            bad = np.zeros(count, dtype=bool)
+            fraction = np.zeros((count, 2))
+            spectra = self._spectra
+            energy = self._energy
+            peak = np.zeros(count)
+            cold = np.arange(count)
+        if cold.size:
+            start = self._start()
+            estimate[cold], stack[cold], inside[cold], bad[cold] = self._search(image, cold, start)
+            offset[cold] = start[cold]
+            change[cold] = np.inf
+        for _ in range(self.iterations):
+            # Each aligned pass cuts the error of the last some 30-fold: stop once the
+            # error left, predicted from the last change, is below a tenth of 1/κ.
+            settled = np.where(inside & ~bad, change, 0.0)
+            if not cold.size and not np.nanmax(settled, initial=0.0) * _CONTRACTION >= floor:
+                break
             new_offset = np.rint(estimate).astype(np.intp)
-            moved = (new_offset != offset).any(axis=1)
-            if moved.any():
+            moved = np.flatnonzero((new_offset != offset).any(axis=1))
+            if moved.size:
                 offset = new_offset
-                centre = self._centre + offset
-                now_inside = self._fits(centre)
+                centre, now_inside = self._place(offset)
                 inside = inside & now_inside
-                centre = np.where(now_inside[:, None], centre, self._centre)
                 stack[moved] = self._cut(image, centre[moved])
-            fraction: Float = estimate - offset
-            spectra, energy = _windowed_spectra(stack, basis, fraction[:, 0], fraction[:, 1])
+            fraction = estimate - offset
+            shift = self._shift + fraction
+            spectra, energy = _windowed_spectra(stack, basis, shift[:, 0], shift[:, 1])
             x, y, peak = _refine_peak(
                 self._spectra * spectra,
                 fraction[:, 0],
                 fraction[:, 1],
                 basis,
-                steps=_NEWTON_STEPS[min(iteration, 1)],
+                _NEWTON_STEPS[0 if cold.size else 1],
             )
             new_estimate: Float = np.stack([x, y], axis=1) + offset
-            change = np.where(inside & ~bad, np.abs(new_estimate - estimate).max(axis=1), 0.0)
+            change = np.abs(new_estimate - estimate).max(axis=1)
             estimate = new_estimate
-            # Each aligned pass cuts the error of the last some 30-fold: stop once the
-            # error left, predicted from the last change, is below a tenth of 1/κ.
-            if iteration >= 1 and not np.nanmax(change, initial=0.0) * _CONTRACTION >= floor:
-                break
-        with np.errstate(divide="ignore", invalid="ignore"):
-            quality = np.clip(peak / np.sqrt(self._energy * energy), -1.0, 1.0)
-        quality = np.where(bad | ~inside, 0.0, np.nan_to_num(quality))
+            cold = cold[:0]
+        quality = np.where(bad | ~inside, 0.0, self._correlation(peak, energy))
         lost: NDArray[np.bool_] = bad | ~inside | ~(quality >= self.min_quality)
-        rounded: Float = np.round(estimate * self.upsample) / self.upsample
-        return rounded, quality, lost, stack, centre
+        return _Measured(
+            relative=estimate,
+            quality=quality,
+            lost=lost,
+            centre=self._centre + offset,
+            window=fraction,
+            spectra=spectra,
+            energy=energy,
+        )
 
-    def _after_frame(
-        self,
-        displacement: Float,
-        quality: Float,
-        lost: NDArray[np.bool_],
-        stack: NDArray[Any],
-        centre: NDArray[np.intp],
-    ) -> None:
+    def _correlation(self, peak: Float, energy: NDArray[np.floating[Any]]) -> Float:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            quality: Float = np.nan_to_num(np.clip(peak / np.sqrt(self._energy * energy), -1, 1))
+        return quality
+
+    def _after_frame(self, displacement: Float, measured: _Measured) -> None:
+        lost, quality = measured.lost, measured.quality
         newly_lost = lost & ~self._lost
         if newly_lost.any():
             details = ", ".join(
@@ -458,27 +549,34 @@ class Tracker:
                 stacklevel=3,
             )
         self._lost = lost
+        self._velocity = np.where(
+            np.isfinite(self._prior), measured.relative - self._prior, 0.0
+        )
+        self._velocity[lost] = 0.0
+        self._prior = np.where(lost[:, None], np.nan, measured.relative)
+        self._quality = np.where(lost, 1.0, quality)
         if self.mode == "large":
             self._last = np.where(lost[:, None], self._last, displacement)
             weak = np.flatnonzero(~lost & (quality < self.rereference_below))
             if weak.size:
-                self._rereference(weak, stack[weak], centre[weak])
+                self._rereference(weak, displacement, measured)
 
     def _rereference(
-        self, which: NDArray[np.intp], stack: NDArray[Any], centre: NDArray[np.intp]
+        self, which: NDArray[np.intp], displacement: Float, measured: _Measured
     ) -> None:
         """Make the frame just measured the reference of the points `which` (eq. 6.3).
 
-        The new reference subset is the one last cut for the point, centred on a whole
-        pixel; the point's displacement so far is carried as its base.
+        The new reference subset is the last one cut for the point, under the window of
+        the last pass, which sat on the point; its displacement so far is carried.
         """
-        spectra, energy, bad = _prepare(stack, self._basis)
-        keep = ~bad
-        which = which[keep]
-        self._spectra[which] = np.conj(spectra[keep])
-        self._energy[which] = energy[keep]
-        self._base[which] = self._last[which]
-        self._centre[which] = centre[keep]
+        self._spectra[which] = np.conj(measured.spectra[which])
+        self._energy[which] = measured.energy[which]
+        self._shift[which] += measured.window[which]
+        self._centre[which] = measured.centre[which]
+        self._base[which] = displacement[which]
+        self._prior[which] = 0.0
+        self._velocity[which] = 0.0
+        self._quality[which] = 1.0
 
     def _sample(
         self,
@@ -488,7 +586,10 @@ class Tracker:
         index: int | None,
         time: float | None,
     ) -> Sample:
-        raw = np.where(lost[:, None], np.nan, displacement)
+        # Reported on the 1/κ grid that the user asked for (thesis eq. 3.13).
+        raw = np.where(
+            lost[:, None], np.nan, np.round(displacement * self.upsample) / self.upsample
+        )
         corrected = raw
         if self._reference_index is not None:
             corrected = raw - raw[self._reference_index]
