@@ -171,3 +171,32 @@ def test_track_is_a_lazy_generator_over_an_endless_source() -> None:
         assert sample.frame == index
         truth = np.sin(2 * np.pi * 5.0 * index / specimen.fps)
         assert sample.u[0] == pytest.approx(truth, abs=0.005)
+
+
+def test_a_live_sequence_keeps_its_accuracy_from_frame_to_frame() -> None:
+    # Frames that follow each other start from the last estimate: the answer must be the
+    # one a fresh search gives, to the same accuracy.
+    motion = Harmonic(amplitude_u=1.8, amplitude_v=-1.3, frequency=3.0)
+    specimen = Specimen(SHAPE, seed=10, motions=[motion])
+    tracker = Tracker(specimen.reference(), GRID, upsample=1000)
+    errors = []
+    for index in range(30):
+        sample = tracker.update(specimen.frame(index))
+        truth = specimen.displacement(np.array(0.0), np.array(0.0), index / specimen.fps)
+        fresh = Tracker(specimen.reference(), GRID, upsample=1000).update(specimen.frame(index))
+        np.testing.assert_allclose(sample.u, fresh.u, atol=0.0015)
+        np.testing.assert_allclose(sample.v, fresh.v, atol=0.0015)
+        errors += [*(sample.u - truth[0]), *(sample.v - truth[1])]
+    assert np.sqrt(np.mean(np.square(errors))) <= 0.002
+
+
+def test_a_sudden_jump_is_found_again() -> None:
+    # A knock moves the specimen by 6 px between two frames: beyond Newton's reach from
+    # the last estimate, so the tracker must search for it from the correlation peak.
+    reference = Specimen(SHAPE, seed=11).reference()
+    tracker = Tracker(reference, GRID[:4], upsample=1000)
+    for u, v in [(0.2, 0.1), (0.25, 0.12), (6.25, -3.88), (6.3, -3.9)]:
+        frame = Specimen(SHAPE, seed=11, motions=[Translation(u=u, v=v)]).frame(1)
+        sample = tracker.update(frame)
+        np.testing.assert_allclose(sample.u, u, atol=0.003)
+        np.testing.assert_allclose(sample.v, v, atol=0.003)
