@@ -8,16 +8,22 @@ continuous correlation that the upsampled matrix-multiplication DFT of Guizar-Si
 Thurman and Fienup [1]_ samples with a step of :math:`1/\kappa` px. Two changes make it
 accurate and fast enough for many subsets per frame at a high rate.
 
-**Apodisation against bias.** Applied to subsets cut from a larger image, plain DFT
-registration is biased towards zero by 0.1--0.3 px for shifts of 1--2 px: the FFT treats
-the subset as periodic, so its edges, its mean grey level and the part of the pattern that
-leaves the window all correlate. Each subset is therefore made zero-mean under a separable
-Hann window :math:`w` (the weighted mean :math:`\bar f = \sum w f / \sum w` is removed,
-then the window applied), which takes out the DC term exactly and tapers the edges [2]_.
-That cuts the bias about five-fold. The rest comes from the pattern moving under a fixed
-window; it vanishes when the two subsets are aligned, which is why
-:class:`rtcorr.Tracker`, which has the whole frame, resamples the current subset at the
-estimated position and registers the residual again until it converges.
+**Apodisation and a window that follows the pattern, against bias.** Applied to subsets
+cut from a larger image, plain DFT registration is biased towards zero by 0.1--0.3 px for
+shifts of 1--2 px: the FFT treats the subset as periodic, so its edges, its mean grey
+level and the part of the pattern that leaves the window all correlate. Each subset is
+therefore made zero-mean under a separable window :math:`w` (the weighted mean
+:math:`\bar f = \sum w f / \sum w` is removed, then the window applied), which takes out
+the DC term exactly and tapers the edges [2]_. That cuts the bias about five-fold; the
+rest comes from the pattern moving under a fixed window. So the estimate is used to move
+the window over the current subset, :math:`w(\mathbf{x} - \mathbf{d})`: a window is a
+continuous function sampled at the pixels, and once it has moved with the pattern the
+windowed current subset *is* the windowed reference subset translated, whose correlation
+peaks exactly at the shift. Each such re-centring pass cuts the error some 30-fold
+(``iterations``, default 2: from 0.05 px to 0.0004 px RMS on N = 64 speckle subsets).
+:class:`rtcorr.Tracker`, which has the whole frame, also re-cuts the current subset by
+whole pixels, so that its window moves by a fraction of a pixel only and no pattern
+leaves the subset; it can then use a flatter Tukey window, which lets less noise through.
 
 **Newton refinement instead of a 1.5κ × 1.5κ zoom.** The upsampled DFT correlation is the
 trigonometric polynomial
@@ -28,8 +34,8 @@ trigonometric polynomial
 
 whose maximum is the displacement :math:`(u, v)`. Its gradient and Hessian are sums of the
 same kind, computed together as one small matrix product per subset, so a few Newton steps
-from the integer peak find the maximum to 1e-6 px at a cost that does not depend on
-:math:`\kappa`. The maximum is then rounded to the :math:`1/\kappa` grid, the resolution
+from the integer peak (moved by a three-point parabola) find the maximum to 1e-4 px at a
+cost that does not depend on :math:`\kappa`. The maximum is then rounded to the :math:`1/\kappa` grid, the resolution
 the user asked for (thesis eq. 3.13); ``upsample=1`` gives the integer peak alone. The
 matrix-multiplication DFT evaluates :math:`O(\kappa^2)` points of the same function for
 the same answer.

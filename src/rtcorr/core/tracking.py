@@ -7,28 +7,42 @@ serves a live camera and a recorded sequence.
 How a frame is measured
 -----------------------
 For each point a reference subset of N × N pixels is cut around it once, and its spectrum
-kept. In a frame, the current subset is first cut at the subset's position and registered
-(:mod:`rtcorr.core.registration`). The current subset then follows the estimate: it is cut
-again at the estimate's whole-pixel position and its window moved by the remaining
-fraction of a pixel, and the residual is registered again, until the estimate moves by
-less than a tenth of the output step :math:`1/\kappa` (or ``iterations`` passes). At the
-fixed point the window over the current subset covers exactly the material that the
-reference window covered, so the estimate carries neither the pull towards zero of a fixed
-window nor the loss of overlap. All points of a frame go through each pass together.
+kept; its window is centred on the point itself (half a pixel off the subset's middle for
+an even N, or wherever a point between pixels lies). In a frame, each current subset is
+cut at the whole-pixel part of the point's expected position and its window moved by the
+rest, and the pair is registered (:mod:`rtcorr.core.registration`); the subset then
+follows the estimate, re-cut by whole pixels and re-windowed, until the error left,
+predicted from the last change, is below a tenth of the output step :math:`1/\kappa` (or
+``iterations`` passes). At that fixed point the window over the current subset covers
+exactly the material that the reference window covered, so the estimate carries neither
+the pull towards zero of a fixed window nor the loss of overlap. All points of a frame
+go through each pass together.
+
+A point's expected position is where its last two frames put it (constant velocity):
+for smooth motion one pass is then enough. A point that has none (the first frame, after
+a loss) or that lands further than a pixel from it, or with a clearly lower correlation
+(a knock, a jump), is searched for afresh: the current subset is cut at its start
+position and the integer peak of the correlation places the window of the first pass.
+
+A subset measures a translation: under a displacement gradient it reports the
+displacement averaged over its texture (thesis 6.1.1), whose centroid lies within a pixel
+or two of the point for N = 64; the error is about the gradient times that distance
+(0.01 px at 1 % strain). Smaller subsets lower it, at the cost of more noise.
 
 Modes (thesis 6.1.2)
 --------------------
 ``"small"`` (Eulerian, eq. 6.2)
-    Every frame is compared with the reference frame, starting from the subset's fixed
-    position, so each frame is measured on its own and a bad frame cannot spoil the next.
-    Valid for displacements up to about N/4.
+    Every frame is compared with the reference frame, and a search starts from the
+    subset's fixed position, so a bad frame cannot spoil the next: the result is the same
+    fixed point whether a frame starts from the last one or from scratch. Valid for
+    displacements up to about N/4.
 ``"large"`` (Lagrangian, eq. 6.3)
-    The subsets follow the material: each frame starts from the previous frame's
-    estimate, so displacements are limited only by the frame, and between frames by
+    The subsets follow the material: a search starts from the previous frame's
+    position, so displacements are limited only by the frame, and between frames by
     about N/4. A point is compared with the reference frame for as long as the pattern
     still correlates (``quality >= rereference_below``); when it no longer does, the
-    previous frame becomes that point's reference and its displacement so far is carried,
-    as in eq. 6.3. Rigid motion never triggers this, so it accumulates no error.
+    frame just measured becomes that point's reference and its displacement so far is
+    carried, as in eq. 6.3. Rigid motion never triggers this, so it accumulates no error.
     Positions and displacements are always in reference-frame coordinates.
 
 Reference point

@@ -1,0 +1,106 @@
+"""Draw the figures of the documentation from the code as it is.
+
+Run: ``.venv/bin/python docs/figures/make_figures.py`` (needs the ``docs`` extra).
+"""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+from skimage.registration import phase_cross_correlation
+
+from rtcorr import Point, Tracker, register_many
+from rtcorr.app.demo import run_demo
+from rtcorr.core.synthetic import Specimen, Translation
+
+HERE = Path(__file__).resolve().parent
+N = 64
+SHAPE = (360, 480)
+#: rtcorr without its 1/κ rounding, to show what is left of the bias.
+FINE = 10**6
+CENTRES = [(120, 100), (240, 180), (360, 260), (200, 260), (300, 100)]
+
+
+def bias_figure() -> None:
+    """Error of u against the true shift, four ways, on the same subsets."""
+    shifts = np.linspace(-2, 2, 41) + 0.0123
+    reference = Specimen(SHAPE, seed=7, quantize=False).reference()
+    points = [Point(f"p{k}", float(x), float(y)) for k, (x, y) in enumerate(CENTRES)]
+    window = np.outer(np.hanning(N), np.hanning(N))
+    curves: dict[str, list[float]] = {
+        "scikit-image, plain": [],
+        "scikit-image, zero-mean Hann": [],
+        "rtcorr.register_many": [],
+        "rtcorr.Tracker": [],
+    }
+    for u in shifts:
+        frame = Specimen(SHAPE, seed=7, quantize=False, motions=[Translation(u=u)]).frame(1)
+        refs = np.stack([reference[y - 32 : y + 32, x - 32 : x + 32] for x, y in CENTRES])
+        curs = np.stack([frame[y - 32 : y + 32, x - 32 : x + 32] for x, y in CENTRES])
+        plain, hann = [], []
+        for a, b in zip(refs, curs, strict=True):
+            plain.append(
+                -phase_cross_correlation(a, b, upsample_factor=1000, normalization=None)[0][1]
+            )
+            a0, b0 = (a - a.mean()) * window, (b - b.mean()) * window
+            hann.append(
+                -phase_cross_correlation(a0, b0, upsample_factor=1000, normalization=None)[0][1]
+            )
+        curves["scikit-image, plain"].append(float(np.mean(plain)) - u)
+        curves["scikit-image, zero-mean Hann"].append(float(np.mean(hann)) - u)
+        curves["rtcorr.register_many"].append(
+            float(register_many(refs, curs, upsample=FINE).u.mean()) - u
+        )
+        sample = Tracker(reference, points, upsample=FINE).update(frame)
+        curves["rtcorr.Tracker"].append(float(sample.u.mean()) - u)
+    figure, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    for name, errors in curves.items():
+        axes[0].plot(shifts, errors, label=name)
+    axes[0].set(
+        xlabel="true shift u (px)",
+        ylabel="mean error of u (px)",
+        title="N = 64, noise-free speckle",
+    )
+    axes[0].legend(fontsize=8)
+    axes[0].grid(alpha=0.3)
+    for name in ("rtcorr.register_many", "rtcorr.Tracker"):
+        axes[1].plot(shifts, np.array(curves[name]) * 1000, label=name)
+    axes[1].set(
+        xlabel="true shift u (px)", ylabel="mean error of u (0.001 px)", title="rtcorr without the 1/κ rounding, enlarged"
+    )
+    axes[1].legend(fontsize=8)
+    axes[1].grid(alpha=0.3)
+    figure.tight_layout()
+    figure.savefig(HERE / "bias.png", dpi=110)
+
+
+def demo_figure() -> None:
+    """The demo's harmonic motion, measured against the truth."""
+    result = run_demo(frames=100)
+    figure, axes = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
+    axes[0].plot(result.time, result.truth_v, "k-", lw=3, alpha=0.3, label="truth")
+    axes[0].plot(result.time, result.measured_v[:, 0], ".", ms=4, label="p1")
+    axes[0].plot(result.time, result.measured_v[:, 1], ".", ms=4, label="p2")
+    axes[0].set(ylabel="v (px)", title="rtcorr demo: harmonic motion, 8-bit, noise σ = 1")
+    axes[0].legend(fontsize=8)
+    error = (result.measured_v - result.truth_v[:, None]) * 1000
+    axes[1].plot(result.time, error, ".", ms=4)
+    axes[1].set(xlabel="time (s)", ylabel="error (0.001 px)")
+    for axis in axes:
+        axis.grid(alpha=0.3)
+    figure.tight_layout()
+    figure.savefig(HERE / "demo.png", dpi=110)
+
+
+if __name__ == "__main__":
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        bias_figure()
+        demo_figure()
+    print(f"wrote {HERE / 'bias.png'} and {HERE / 'demo.png'}")
