@@ -17,7 +17,7 @@ demo: install  ## measure the simulated specimen in harmonic motion, next to the
 	$(BIN)/rtcorr demo
 
 lint: install  ## ruff (with numpydoc docstrings), strict mypy on the core, import layers
-	$(BIN)/ruff check src tests benchmarks
+	$(BIN)/ruff check src tests benchmarks docs
 	$(BIN)/mypy
 	$(BIN)/lint-imports
 

@@ -77,9 +77,15 @@ def _plan(kind: str, array: NDArray[Any], shape: tuple[int, int]) -> Any:
 
 
 def rfft2(stack: NDArray[Any]) -> NDArray[Any]:
-    """Half spectra of a stack of real subsets, over the last two axes."""
+    """Half spectra of a stack of real subsets, over the last two axes.
+
+    With pyFFTW the result is the plan's own output array, valid until the next
+    transform of the same shape in the same thread: use it at once, or copy it. (The
+    spectra of a frame are multiplied by the reference's straight away; copying them
+    every time would cost a tenth of a tracker's frame.)
+    """
     if _choice["backend"] == "pyfftw":
-        result: NDArray[Any] = _plan("r2c", stack, stack.shape[-2:])(stack).copy()
+        result: NDArray[Any] = _plan("r2c", stack, stack.shape[-2:])(stack)
         return result
     spectra: NDArray[Any] = scipy.fft.rfft2(stack, axes=(-2, -1))
     return spectra

@@ -170,13 +170,16 @@ def _taper(window: Window, n: int, shift: Any = 0.0) -> NDArray[np.float64]:
     A shifted window is the same continuous function sampled at other points, so a
     window that follows the pattern sees exactly what the reference window saw.
     """
-    position = np.arange(n) + 0.5 - np.asarray(shift, dtype=np.float64)[..., None]
+    phase = (np.arange(n) + 0.5 - np.asarray(shift, dtype=np.float64)[..., None]) / n
     if window is None:
-        return np.ones(position.shape)
-    phase = position / n
-    edge = np.clip(np.minimum(phase, 1.0 - phase) / (_TAPER[window] / 2), 0.0, 1.0)
-    inside = (phase >= 0.0) & (phase <= 1.0)
-    values: NDArray[np.float64] = np.where(inside, np.sin(0.5 * np.pi * edge) ** 2, 0.0)
+        return np.ones(phase.shape)
+    # Distance to the nearer edge in taper lengths: negative outside the support, where
+    # the clip makes the window zero.
+    edge = np.minimum(phase, 1.0 - phase)
+    edge *= 2.0 / _TAPER[window]
+    np.clip(edge, 0.0, 1.0, out=edge)
+    values: NDArray[np.float64] = np.sin(edge * (0.5 * np.pi))
+    values *= values
     return values
 
 
@@ -249,10 +252,10 @@ def _check_window(window: Any) -> Window:
 def _degenerate(stack: FloatArray, energy: FloatArray, basis: _Basis) -> NDArray[np.bool_]:
     """Flag subsets that are not finite (NaN energy), featureless or clipped.
 
-    Clipping is a property of regions, so every other pixel of every other row tells it
-    as well as all of them, at a quarter of the cost.
+    Clipping is a property of regions, so one pixel in four along each axis tells it as
+    well as all of them, at a sixteenth of the cost.
     """
-    sample = stack[:, ::2, ::2].reshape(stack.shape[0], -1)
+    sample = stack[:, ::4, ::4].reshape(stack.shape[0], -1)
     high = sample.max(axis=1)
     low = sample.min(axis=1)
     with np.errstate(invalid="ignore"):
@@ -453,7 +456,7 @@ def prepare_references(references: Any, *, window: Window = "hann") -> PreparedR
     spectra, energy, bad = _prepare(stack.astype(dtype, copy=False), basis)
     return PreparedReferences(
         spectra=np.conj(spectra), energy=energy, degenerate=bad, shape=shape, window=window
-    )
+    )  # np.conj copies: the transform's output is reused by the next one
 
 
 def register_many(

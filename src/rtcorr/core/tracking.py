@@ -79,9 +79,16 @@ from rtcorr.core.registration import (
 
 __all__ = ["Mode", "Sample", "Tracker"]
 
-#: Error left after an aligned pass, as a fraction of the error before it (measured
-#: 0.01-0.03 with the Tukey window; taken with margin).
-_CONTRACTION = 0.05
+
+
+def _contraction(subset: int) -> float:
+    """Error left after an aligned pass, as a fraction of the error before it.
+
+    Measured on speckle with the Tukey window (95th percentiles, benchmarks'
+    conditions): 0.004 at N = 64, 0.07 at N = 32, worse below; this curve lies above.
+    """
+    return min(0.5, 0.1 * (32 / subset) ** 3.3)
+
 #: The re-centring settles to some 1e-4 px; asking for less only spends passes.
 _FLOOR = 2e-4
 #: Newton steps in the first aligned pass (which starts up to half a pixel from the
@@ -322,7 +329,7 @@ class Tracker:
             reference_stack, self._basis, self._shift[:, 0], self._shift[:, 1]
         )
         degenerate = _degenerate(reference_stack, energy, self._basis)
-        self._spectra = np.conj(spectra)
+        self._spectra = np.conj(spectra)  # a copy, as it must be (see _fft.rfft2)
         self._energy = energy
         if degenerate.any():
             names_bad = [n for n, b in zip(names, degenerate, strict=True) if b]
@@ -338,6 +345,9 @@ class Tracker:
         self._velocity = np.zeros((len(self.points), 2))
         self._quality = np.ones(len(self.points))
         self._count = 0
+        self._names = tuple(names)
+        self._contraction = _contraction(self.subset)
+        self._gauge_names = tuple(e.name for e in self.extensometers)
 
     # -- geometry -------------------------------------------------------------------
 
@@ -470,7 +480,9 @@ class Tracker:
         # frames, which spares the second pass.
         prior = self._prior + self._velocity
         change = np.full(count, np.inf)
-        if np.isfinite(prior).all():
+        warm = bool(np.isfinite(prior).all())
+        passes = 0
+        if warm:
             # Every point starts where the last frame left it: one aligned pass, unless
             # the pattern jumped further than Newton reaches.
             offset: NDArray[np.intp] = np.rint(prior).astype(np.intp)
@@ -505,10 +517,10 @@ class Tracker:
             offset[cold] = start[cold]
             change[cold] = np.inf
         for _ in range(self.iterations):
-            # Each aligned pass cuts the error of the last some 30-fold: stop once the
+            # Each aligned pass cuts the error of the last many-fold: stop once the
             # error left, predicted from the last change, is below a tenth of 1/κ.
             settled = np.where(inside & ~bad, change, 0.0)
-            if not cold.size and not np.nanmax(settled, initial=0.0) * _CONTRACTION >= floor:
+            if not cold.size and not np.nanmax(settled, initial=0.0) * self._contraction >= floor:
                 break
             new_offset = np.rint(estimate).astype(np.intp)
             moved = np.flatnonzero((new_offset != offset).any(axis=1))
@@ -531,7 +543,10 @@ class Tracker:
             change = np.abs(new_estimate - estimate).max(axis=1)
             estimate = new_estimate
             cold = cold[:0]
-        quality = np.where(bad | ~inside, 0.0, self._correlation(peak, energy))
+            passes += 1
+        if passes or not warm:
+            quality = self._correlation(peak, energy)
+        quality = np.where(bad | ~inside, 0.0, quality)
         lost: NDArray[np.bool_] = bad | ~inside | ~(quality >= self.min_quality)
         return _Measured(
             relative=estimate,
@@ -539,7 +554,9 @@ class Tracker:
             lost=lost,
             centre=self._centre + offset,
             window=fraction,
-            spectra=spectra,
+            # Kept for a new reference in the large mode only: the transform's output is
+            # overwritten by the next frame's.
+            spectra=spectra.copy() if self.mode == "large" else spectra,
             energy=energy,
         )
 
@@ -617,13 +634,13 @@ class Tracker:
         return Sample(
             frame=self._count if index is None else int(index),
             time=float("nan") if time is None else float(time),
-            points=tuple(p.name for p in self.points),
+            points=self._names,
             u=corrected[:, 0] * factor,
             v=corrected[:, 1] * factor,
             quality=quality,
             x=self._position[:, 0] + raw[:, 0],
             y=self._position[:, 1] + raw[:, 1],
-            extensometers=tuple(e.name for e in self.extensometers),
+            extensometers=self._gauge_names,
             dx=dx * factor,
             dy=dy * factor,
             extension=extension * factor,
