@@ -28,7 +28,7 @@ CENTRES = [(120, 100), (240, 180), (360, 260), (200, 260), (300, 100)]
 
 
 def bias_figure() -> None:
-    """Error of u against the true shift, four ways, on the same subsets."""
+    """Plot the error of u against the true shift, four ways, on the same subsets."""
     shifts = np.linspace(-2, 2, 41) + 0.0123
     reference = Specimen(SHAPE, seed=7, quantize=False).reference()
     points = [Point(f"p{k}", float(x), float(y)) for k, (x, y) in enumerate(CENTRES)]
@@ -72,7 +72,9 @@ def bias_figure() -> None:
     for name in ("rtcorr.register_many", "rtcorr.Tracker"):
         axes[1].plot(shifts, np.array(curves[name]) * 1000, label=name)
     axes[1].set(
-        xlabel="true shift u (px)", ylabel="mean error of u (0.001 px)", title="rtcorr without the 1/κ rounding, enlarged"
+        xlabel="true shift u (px)",
+        ylabel="mean error of u (0.001 px)",
+        title="rtcorr without the 1/κ rounding, enlarged",
     )
     axes[1].legend(fontsize=8)
     axes[1].grid(alpha=0.3)
@@ -81,7 +83,7 @@ def bias_figure() -> None:
 
 
 def demo_figure() -> None:
-    """The demo's harmonic motion, measured against the truth."""
+    """Plot the demo's harmonic motion, measured against the truth."""
     result = run_demo(frames=100)
     figure, axes = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
     axes[0].plot(result.time, result.truth_v, "k-", lw=3, alpha=0.3, label="truth")

@@ -35,10 +35,10 @@ trigonometric polynomial
 whose maximum is the displacement :math:`(u, v)`. Its gradient and Hessian are sums of the
 same kind, computed together as one small matrix product per subset, so a few Newton steps
 from the integer peak (moved by a three-point parabola) find the maximum to 1e-4 px at a
-cost that does not depend on :math:`\kappa`. The maximum is then rounded to the :math:`1/\kappa` grid, the resolution
-the user asked for (thesis eq. 3.13); ``upsample=1`` gives the integer peak alone. The
-matrix-multiplication DFT evaluates :math:`O(\kappa^2)` points of the same function for
-the same answer.
+cost that does not depend on :math:`\kappa`. The maximum is then rounded to the
+:math:`1/\kappa` grid, the resolution the user asked for (thesis eq. 3.13);
+``upsample=1`` gives the integer peak alone. The matrix-multiplication DFT evaluates
+:math:`O(\kappa^2)` points of the same function for the same answer.
 
 **One call for the stack.** All K subsets of a frame are windowed, transformed (one
 real-to-complex FFT call over ``(K, N, N)``), correlated and refined together, with no

@@ -87,7 +87,7 @@ def _contraction(subset: int) -> float:
     Measured on speckle with the Tukey window (95th percentiles, benchmarks'
     conditions): 0.004 at N = 64, 0.07 at N = 32, worse below; this curve lies above.
     """
-    return min(0.5, 0.1 * (32 / subset) ** 3.3)
+    return float(min(0.5, 0.1 * (32 / subset) ** 3.3))
 
 #: The re-centring settles to some 1e-4 px; asking for less only spends passes.
 _FLOOR = 2e-4
