@@ -172,6 +172,11 @@ def test_degenerate_subsets_give_nan_and_a_warning(pattern: np.ndarray) -> None:
     with pytest.warns(DegenerateSubsetWarning, match=r"1 of 2"):
         result = register_many(saturated_refs, saturated_refs)
     assert np.isnan(result.u[1])
+    with pytest.warns(DegenerateSubsetWarning, match=r"1 of 1"):
+        single = register(flat, good)
+    assert np.isnan(single.u)
+    assert np.isnan(single.v)
+    assert single.quality == 0
 
 
 def test_colour_images_are_refused_with_a_hint() -> None:

@@ -637,4 +637,6 @@ def register(
     batch = register_many(
         ref[None], cur[None], upsample=upsample, window=window, iterations=iterations
     )
-    return Registration(u=float(batch.u[0]), v=float(batch.v[0]), quality=float(batch.quality[0]))
+    # Back on the 1/κ grid in double precision (the batch may be float32).
+    u, v = (float(np.round(float(value[0]) * upsample)) / upsample for value in (batch.u, batch.v))
+    return Registration(u=u, v=v, quality=float(batch.quality[0]))
