@@ -113,9 +113,7 @@ def main() -> int:
 
                 def scikit(refs=refs, curs=curs, upsample=upsample) -> None:
                     for a, b in zip(refs, curs, strict=True):
-                        phase_cross_correlation(
-                            a, b, upsample_factor=upsample, normalization=None
-                        )
+                        phase_cross_correlation(a, b, upsample_factor=upsample, normalization=None)
 
                 def pairs(prepared=prepared, curs=curs, upsample=upsample) -> None:
                     register_many(prepared, curs, upsample=upsample)

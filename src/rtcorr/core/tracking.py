@@ -80,7 +80,6 @@ from rtcorr.core.registration import (
 __all__ = ["Mode", "Sample", "Tracker"]
 
 
-
 def _contraction(subset: int) -> float:
     """Error left after an aligned pass, as a fraction of the error before it.
 
@@ -88,6 +87,7 @@ def _contraction(subset: int) -> float:
     conditions): 0.004 at N = 64, 0.07 at N = 32, worse below; this curve lies above.
     """
     return float(min(0.5, 0.1 * (32 / subset) ** 3.3))
+
 
 #: The re-centring settles to some 1e-4 px; asking for less only spends passes.
 _FLOOR = 2e-4
@@ -580,9 +580,7 @@ class Tracker:
                 stacklevel=3,
             )
         self._lost = lost
-        self._velocity = np.where(
-            np.isfinite(self._prior), measured.relative - self._prior, 0.0
-        )
+        self._velocity = np.where(np.isfinite(self._prior), measured.relative - self._prior, 0.0)
         self._velocity[lost] = 0.0
         self._prior = np.where(lost[:, None], np.nan, measured.relative)
         self._quality = np.where(lost, 1.0, quality)
