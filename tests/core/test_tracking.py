@@ -200,3 +200,24 @@ def test_a_sudden_jump_is_found_again() -> None:
         sample = tracker.update(frame)
         np.testing.assert_allclose(sample.u, u, atol=0.003)
         np.testing.assert_allclose(sample.v, v, atol=0.003)
+
+
+def test_a_lost_point_does_not_slow_or_spoil_the_others() -> None:
+    # One point leaves the field (its area goes blank for good); the others keep their
+    # accuracy, and the lost one is searched for again in every frame.
+    specimen = Specimen(SHAPE, seed=12, motions=[Harmonic(amplitude_u=1.0, frequency=4.0)])
+    tracker = Tracker(specimen.reference(), GRID[:4], upsample=1000)
+    for index in range(8):
+        frame = specimen.frame(index).copy()
+        if index >= 3:
+            frame[:125, :140] = 128
+        truth = np.sin(2 * np.pi * 4.0 * index / specimen.fps)
+        if index == 3:
+            with pytest.warns(DegenerateSubsetWarning, match="lost p0"):
+                sample = tracker.update(frame)
+        else:
+            sample = tracker.update(frame)
+        measured = sample.u[1:] if index >= 3 else sample.u
+        np.testing.assert_allclose(measured, truth, atol=0.003)
+        if index >= 3:
+            assert np.isnan(sample.u[0])

@@ -480,11 +480,13 @@ class Tracker:
         # frames, which spares the second pass.
         prior = self._prior + self._velocity
         change = np.full(count, np.inf)
-        warm = bool(np.isfinite(prior).all())
+        warm = np.asarray(np.isfinite(prior).all(axis=1), dtype=bool)
         passes = 0
-        if warm:
-            # Every point starts where the last frame left it: one aligned pass, unless
-            # the pattern jumped further than Newton reaches.
+        if warm.any():
+            # Points start where the last frames left them: one aligned pass, unless the
+            # pattern jumped further than Newton reaches. (Points without a start, lost
+            # in the last frame, are searched for below.)
+            prior = np.where(warm[:, None], prior, 0.0)
             offset: NDArray[np.intp] = np.rint(prior).astype(np.intp)
             centre, inside = self._place(offset)
             stack = self._cut(image, centre)
@@ -499,7 +501,7 @@ class Tracker:
             change = np.abs(estimate - prior).max(axis=1)
             quality = self._correlation(peak, energy)
             jumped = ~(change <= _WARM_REACH) | ~(quality >= self._quality - _WARM_DROP)
-            cold = np.flatnonzero(jumped & inside & ~bad)
+            cold = np.flatnonzero(~warm | (jumped & inside & ~bad))
         else:
             offset = np.zeros((count, 2), dtype=np.intp)
             stack = np.empty((count, *basis.shape), dtype=self.dtype)
@@ -544,7 +546,7 @@ class Tracker:
             estimate = new_estimate
             cold = cold[:0]
             passes += 1
-        if passes or not warm:
+        if passes or not warm.any():
             quality = self._correlation(peak, energy)
         quality = np.where(bad | ~inside, 0.0, quality)
         lost: NDArray[np.bool_] = bad | ~inside | ~(quality >= self.min_quality)
