@@ -52,6 +52,7 @@ if typer is not None:
         )
 
         def show(index: int, t: float, truth: float, v: np.ndarray, extension: float) -> None:
+            truth = round(truth, 6) + 0.0  # no "-0.0000" where sin(2π) is -2e-16
             if index % every == 0:
                 error = float(np.max(np.abs(v - truth)))
                 typer.echo(
