@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -74,6 +75,114 @@ if typer is not None:
             f"RMS {float(np.sqrt(np.mean(result.extension**2))):.4f} px (truth 0); "
             f"{result.frames_per_second:.0f} frames/s measured"
         )
+
+    @app.command()
+    def measure(
+        source: str = typer.Argument(
+            ...,
+            help="Frames: a folder or glob of images, a TIFF stack, a video, a Photron "
+            ".cih/.cihx, a Phantom .cine, 'synthetic:?...' or 'camera:opencv:<index|URL>'.",
+        ),
+        config: Path | None = typer.Option(
+            None, "--config", "-c", help="Measurement config, TOML (see DESIGN.md)."
+        ),
+        out: Path = typer.Option(
+            Path("results"), "--out", "-o", help="Results folder; never overwritten."
+        ),
+        point: list[str] = typer.Option(
+            [], "--point", "-p", help="A tracked point NAME=X,Y in px (repeatable)."
+        ),
+        extensometer: list[str] = typer.Option(
+            [], "--extensometer", "-e", help="An extensometer NAME=A,B between points."
+        ),
+        reference_point: str | None = typer.Option(
+            None, help="A point on a stationary background; its motion is subtracted."
+        ),
+        subset: int | None = typer.Option(None, help="Subset size N, px (default 64)."),
+        upsample: int | None = typer.Option(
+            None, help="Upsampling κ: results on a 1/κ px grid (default 100)."
+        ),
+        mode: str | None = typer.Option(
+            None, help="'small' (fixed reference) or 'large' (subsets follow the material)."
+        ),
+        px_per_mm: float | None = typer.Option(None, help="Scale: lengths in mm."),
+        frames: int | None = typer.Option(None, min=1, help="Measure at most this many frames."),
+        duration: float | None = typer.Option(None, help="Measure at most this many seconds."),
+        rate: float | None = typer.Option(None, help="Sampling rate, Hz (skip frames between)."),
+        save_frames: bool = typer.Option(False, help="Also save the frames, losslessly."),
+        realtime: bool = typer.Option(
+            False, help="Replay a recording at its recorded frame rate, as a live camera."
+        ),
+        plot: bool = typer.Option(True, help="Draw plot.png in the results folder."),
+    ) -> None:
+        """Measure points and extensometers in a recording or a camera, into a folder."""
+        from rtcorr.app.measure import run_measure
+
+        code = run_measure(
+            source,
+            config=config,
+            out=out,
+            points=point,
+            extensometers=extensometer,
+            reference_point=reference_point,
+            subset=subset,
+            upsample=upsample,
+            mode=mode,
+            px_per_mm=px_per_mm,
+            frames=frames,
+            duration=duration,
+            rate=rate,
+            save_frames=save_frames,
+            realtime=realtime,
+            plot=plot,
+        )
+        raise typer.Exit(code)
+
+    @app.command()
+    def synth(
+        out: Path = typer.Option(..., "--out", "-o", help="Output folder (never overwritten)."),
+        motion: str = typer.Option(
+            "",
+            help="Motion and its parameters as in a synthetic: URI, e.g. "
+            "'harmonic&amplitude_v=3&frequency=2', 'translation&u=0.4', 'strain&exx=0.002', "
+            "'vibration+jitter&vibration.amplitude=1'; empty: the demo's motion.",
+        ),
+        frames: int = typer.Option(100, min=1, help="Number of frames."),
+        format: str = typer.Option(
+            "png", "--format", "-f", help="png, tiff, tiff-stack, ffv1 or mraw."
+        ),
+        size: str | None = typer.Option(None, help="Frame size WIDTHxHEIGHT (640x480)."),
+        fps: float | None = typer.Option(None, help="Frame rate, Hz (100)."),
+        noise: float | None = typer.Option(None, help="Noise σ, grey levels (1)."),
+        bit_depth: int | None = typer.Option(None, help="8, 12 or 16 bits (8)."),
+        seed: int | None = typer.Option(None, help="Seed of the pattern and noise (0)."),
+        point: list[str] = typer.Option(
+            [], "--point", "-p", help="Where to write the truth, NAME=X,Y (repeatable)."
+        ),
+    ) -> None:
+        """Write a synthetic sequence with known motion, and its truth, for checking."""
+        from rtcorr.app.synth import synthesize
+        from rtcorr.core.errors import RtcorrError
+        from rtcorr.io.config import parse_point
+
+        try:
+            written = synthesize(
+                out,
+                motion=motion,
+                frames=frames,
+                format=format,
+                size=size,
+                fps=fps,
+                noise=noise,
+                bit_depth=bit_depth,
+                seed=seed,
+                points=[parse_point(text) for text in point],
+            )
+        except (RtcorrError, OSError) as error:
+            typer.echo(f"rtcorr synth: {error}", err=True)
+            raise typer.Exit(2) from error
+        typer.echo(f"wrote {written.frames} frames: {written.source}")
+        typer.echo(f"truth: {written.truth}")
 
     @app.command()
     def version() -> None:

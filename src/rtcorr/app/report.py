@@ -1,0 +1,171 @@
+"""What a measurement shows its user: live progress, the summary table, the plot."""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+from rtcorr.app.session import SessionSummary
+from rtcorr.core.tracking import Sample
+from rtcorr.io.recorders import Results
+
+__all__ = ["Progress", "plot_results", "summary_lines"]
+
+
+def _values(sample: Sample, limit: int = 4) -> str:
+    parts = [
+        f"{name} u={u:+.4f} v={v:+.4f}"
+        for name, u, v in zip(sample.points[:limit], sample.u, sample.v, strict=False)
+    ]
+    parts += [
+        f"{name} ε={strain:+.3e}"
+        for name, strain in zip(sample.extensometers[:limit], sample.strain, strict=False)
+    ]
+    return "  ".join(parts)
+
+
+class Progress:
+    """A listener that shows the frame count, the rate and the current values.
+
+    On a terminal one line is redrawn a few times a second; elsewhere (a log file, a
+    pipe) a plain line is written every `interval` seconds.
+
+    Parameters
+    ----------
+    stream : file, optional
+        Where to write (standard error by default).
+    interval : float, optional
+        Seconds between plain log lines.
+    """
+
+    def __init__(self, stream: IO[str] | None = None, *, interval: float = 1.0) -> None:
+        self.stream = stream or sys.stderr
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.interval = 0.2 if self.tty else interval
+        self.count = 0
+        self._start = time.monotonic()
+        self._shown = -math.inf
+
+    def __call__(self, sample: Sample) -> None:
+        """Count a sample and show it when it is time."""
+        self.count += 1
+        now = time.monotonic()
+        if now - self._shown < self.interval:
+            return
+        self._shown = now
+        rate = self.count / max(now - self._start, 1e-9)
+        line = f"frame {sample.frame:>7d}  {rate:8.1f} frames/s  {_values(sample)}"
+        if self.tty:
+            self.stream.write("\r\x1b[2K" + line[:200])
+        else:
+            self.stream.write(line + "\n")
+        self.stream.flush()
+
+    def finish(self) -> None:
+        """End the redrawn line."""
+        if self.tty and self.count:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+def summary_lines(summary: SessionSummary, results: Results) -> list[str]:
+    """Write the end-of-measurement table: one row per point and extensometer.
+
+    Parameters
+    ----------
+    summary : SessionSummary
+        How the session went.
+    results : Results
+        The results folder, read back from disk.
+
+    Returns
+    -------
+    list of str
+        Lines of text.
+    """
+    unit = results.unit
+    lines = [
+        f"{summary.status}: {summary.frames} frames in {summary.seconds:.1f} s "
+        f"({summary.rate:.1f} frames/s), {summary.bad_frames} unreadable; "
+        f"results in {summary.folder}",
+        f"{'name':<12} {'final u/dx':>12} {'final v/dy':>12} {'max |disp|':>11} "
+        f"{'final strain':>13} {'lost':>6}  ({unit})",
+    ]
+
+    def final(values: np.ndarray) -> float:
+        finite = values[np.isfinite(values)]
+        return float(finite[-1]) if finite.size else float("nan")
+
+    def peak(*arrays: np.ndarray) -> float:
+        magnitude = np.hypot(*arrays)
+        return float(np.nanmax(magnitude)) if np.isfinite(magnitude).any() else float("nan")
+
+    for name in results.points:
+        u, v = results[f"{name}_u"], results[f"{name}_v"]
+        lost = int(np.count_nonzero(~np.isfinite(u)))
+        lines.append(
+            f"{name:<12} {final(u):12.4f} {final(v):12.4f} {peak(u, v):11.4f} {'':>13} {lost:6d}"
+        )
+    for name in results.extensometers:
+        dx, dy = results[f"{name}_dx"], results[f"{name}_dy"]
+        strain = results[f"{name}_strain"]
+        lost = int(np.count_nonzero(~np.isfinite(strain)))
+        lines.append(
+            f"{name:<12} {final(dx):12.4f} {final(dy):12.4f} {peak(dx, dy):11.4f} "
+            f"{final(strain):13.4e} {lost:6d}"
+        )
+    return lines
+
+
+def plot_results(results: Results, path: str | Path) -> Path:
+    """Draw every point and extensometer against time into a PNG.
+
+    Parameters
+    ----------
+    results : Results
+        A results folder, read back.
+    path : path
+        The PNG to write.
+
+    Returns
+    -------
+    Path
+        The file written.
+    """
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError as error:  # pragma: no cover - depends on the environment
+        raise ImportError(
+            "the plot needs matplotlib: install the 'plot' extra, pip install 'rtcorr[plot]'"
+        ) from error
+    time_s = results.time
+    x: Any = time_s if np.isfinite(time_s).any() else results.frame
+    xlabel = "time (s)" if x is time_s else "frame"
+    rows = len(results.points) + len(results.extensometers)
+    figure, axes = plt.subplots(rows, 1, figsize=(8, 1.9 * rows + 0.6), sharex=True, squeeze=False)
+    unit = results.unit
+    for axis, name in zip(axes[:, 0], results.points, strict=False):
+        axis.plot(x, results[f"{name}_u"], lw=1, label="u")
+        axis.plot(x, results[f"{name}_v"], lw=1, label="v")
+        axis.set_ylabel(f"{name} ({unit})")
+        axis.legend(loc="upper right", fontsize=7)
+    for axis, name in zip(axes[len(results.points) :, 0], results.extensometers, strict=False):
+        axis.plot(x, results[f"{name}_strain"], lw=1, color="C3", label="strain")
+        axis.set_ylabel(f"{name} strain")
+        axis.legend(loc="upper right", fontsize=7)
+    for axis in axes[:, 0]:
+        axis.grid(alpha=0.3)
+    axes[-1, 0].set_xlabel(xlabel)
+    figure.tight_layout()
+    out = Path(path)
+    figure.savefig(out, dpi=100)
+    plt.close(figure)
+    return out
