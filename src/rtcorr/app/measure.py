@@ -48,7 +48,53 @@ def run_measure(
 
     Parameters are those of the command; see ``rtcorr measure --help``.
     """
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s", stream=sys.stderr)
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(levelname)s %(message)s"))
+    logger = logging.getLogger("rtcorr")
+    logger.addHandler(handler)
+    logger.setLevel(logging.INFO)
+    try:
+        return _run(
+            source,
+            config=config,
+            out=out,
+            points=points,
+            extensometers=extensometers,
+            reference_point=reference_point,
+            subset=subset,
+            upsample=upsample,
+            mode=mode,
+            px_per_mm=px_per_mm,
+            frames=frames,
+            duration=duration,
+            rate=rate,
+            save_frames=save_frames,
+            realtime=realtime,
+            plot=plot,
+        )
+    finally:
+        logger.removeHandler(handler)
+
+
+def _run(
+    source: str,
+    *,
+    config: Path | None,
+    out: Path,
+    points: Sequence[str],
+    extensometers: Sequence[str],
+    reference_point: str | None,
+    subset: int | None,
+    upsample: int | None,
+    mode: str | None,
+    px_per_mm: float | None,
+    frames: int | None,
+    duration: float | None,
+    rate: float | None,
+    save_frames: bool,
+    realtime: bool,
+    plot: bool,
+) -> int:
     try:
         settings = merge(
             load_config(config) if config is not None else None,

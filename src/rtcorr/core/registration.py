@@ -177,7 +177,8 @@ def _taper(window: Window, n: int, shift: Any = 0.0) -> NDArray[np.float64]:
     # the clip makes the window zero.
     edge = np.minimum(phase, 1.0 - phase)
     edge *= 2.0 / _TAPER[window]
-    np.clip(edge, 0.0, 1.0, out=edge)
+    np.maximum(edge, 0.0, out=edge)
+    np.minimum(edge, 1.0, out=edge)
     values: NDArray[np.float64] = np.sin(edge * (0.5 * np.pi))
     values *= values
     return values
@@ -287,7 +288,8 @@ def _windowed_spectra(
         wy, wx = basis.wy[None, :], basis.wx[None, :]
     elif rows == cols:
         both = _taper(basis.window, rows, np.concatenate([shift_y, shift_x]))
-        wy, wx = np.split(both.astype(basis.dtype), 2)
+        both = both.astype(basis.dtype)
+        wy, wx = both[: len(shift_y)], both[len(shift_y) :]
     else:
         wy = _taper(basis.window, rows, shift_y).astype(basis.dtype)
         wx = _taper(basis.window, cols, shift_x).astype(basis.dtype)
@@ -400,8 +402,8 @@ def _refine_peak(
                 climb = 0.25 / np.hypot(cx, cy)
                 dx = np.where(concave, dx, np.nan_to_num(cx * climb))
                 dy = np.where(concave, dy, np.nan_to_num(cy * climb))
-            dx = np.clip(dx, -_MAX_NEWTON_STEP, _MAX_NEWTON_STEP)
-            dy = np.clip(dy, -_MAX_NEWTON_STEP, _MAX_NEWTON_STEP)
+            dx = np.minimum(np.maximum(dx, -_MAX_NEWTON_STEP), _MAX_NEWTON_STEP)
+            dy = np.minimum(np.maximum(dy, -_MAX_NEWTON_STEP), _MAX_NEWTON_STEP)
             x += dx
             y += dy
             if not np.abs(dx).max(initial=0.0) >= _NEWTON_TOLERANCE and not (

@@ -61,7 +61,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
-from numpy.lib.stride_tricks import sliding_window_view
+from numpy.lib.stride_tricks import as_strided
 from numpy.typing import NDArray
 
 from rtcorr.core._validation import as_image, compute_dtype, positive_int
@@ -362,7 +362,12 @@ class Tracker:
     def _cut(self, frame: NDArray[Any], centre: NDArray[np.intp]) -> NDArray[Any]:
         """Subsets (K, N, N) centred on integer positions (x, y), in the compute dtype."""
         n = self.subset
-        windows = sliding_window_view(frame, (n, n))
+        rows, cols = frame.shape
+        # All N × N windows of the frame as a view (what sliding_window_view makes, without
+        # its checks, which cost more than the cut itself for a few subsets).
+        windows = as_strided(
+            frame, (rows - n + 1, cols - n + 1, n, n), frame.strides * 2, writeable=False
+        )
         corner = centre - n // 2
         stack: NDArray[Any] = windows[corner[:, 1], corner[:, 0]].astype(self.dtype)
         return stack
@@ -564,7 +569,10 @@ class Tracker:
 
     def _correlation(self, peak: Float, energy: NDArray[np.floating[Any]]) -> Float:
         with np.errstate(divide="ignore", invalid="ignore"):
-            quality: Float = np.nan_to_num(np.clip(peak / np.sqrt(self._energy * energy), -1, 1))
+            quality: Float = peak / np.sqrt(self._energy * energy)
+        quality[~np.isfinite(quality)] = 0.0
+        np.minimum(quality, 1.0, out=quality)
+        np.maximum(quality, -1.0, out=quality)
         return quality
 
     def _after_frame(self, displacement: Float, measured: _Measured) -> None:
@@ -627,9 +635,12 @@ class Tracker:
             corrected[self._reference_index] = raw[self._reference_index]
         a = self._position[self._ends[:, 0]]
         b = self._position[self._ends[:, 1]]
-        dx, dy, extension, strain = extensometer_readings(
-            a, b, raw[self._ends[:, 0]], raw[self._ends[:, 1]]
-        )
+        if len(self._ends):
+            dx, dy, extension, strain = extensometer_readings(
+                a, b, raw[self._ends[:, 0]], raw[self._ends[:, 1]]
+            )
+        else:
+            dx = dy = extension = strain = np.zeros(0)
         factor = 1.0 if self.scale is None else 1.0 / self.scale.px_per_mm
         return Sample(
             frame=self._count if index is None else int(index),

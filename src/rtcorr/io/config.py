@@ -1,0 +1,524 @@
+"""The measurement configuration: the TOML file of DESIGN.md, parsed and validated.
+
+A configuration names the subset size N, the upsampling κ, the mode, an optional scale
+and reference point, and the tracked points and extensometers::
+
+    subset = 64          # N, px
+    upsample = 100       # κ, 1/px
+    mode = "small"       # or "large"
+    px_per_mm = 22.89    # optional
+    reference_point = "fixed"   # optional
+
+    [[points]]
+    name = "p1"
+    x = 120.0
+    y = 200.0
+
+    [[extensometers]]
+    name = "e1"
+    a = "p1"
+    b = "p2"
+
+:func:`load_config` reads such a file, :func:`parse_point` and
+:func:`parse_extensometer` read the command line's inline options
+(``--point p1=120,200``, ``--extensometer e1=p1,p2``) and :func:`merge` lays those over a
+file. Every error is a :class:`ConfigError` that names the file, the entry and the limit
+that was broken, and echoes the value that broke it.
+
+Examples
+--------
+>>> config = merge(None, points=[parse_point("p1=120,200"), parse_point("p2=420,200")],
+...                extensometers=[parse_extensometer("e1=p1,p2")], subset=32)
+>>> config.subset, [p.name for p in config.points], config.extensometers[0].b
+(32, ['p1', 'p2'], 'p2')
+>>> config.as_dict()["points"][0]
+{'name': 'p1', 'x': 120.0, 'y': 200.0}
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import os
+import tomllib
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from rtcorr.core.errors import InvalidInputError
+from rtcorr.core.gauges import Extensometer, Point
+
+__all__ = [
+    "ConfigError",
+    "MeasurementConfig",
+    "load_config",
+    "merge",
+    "parse_extensometer",
+    "parse_point",
+]
+
+Mode = Literal["small", "large"]
+MODES = ("small", "large")
+MIN_SUBSET = 8
+
+_TOP_KEYS = (
+    "subset",
+    "upsample",
+    "mode",
+    "px_per_mm",
+    "reference_point",
+    "points",
+    "extensometers",
+)
+_POINT_KEYS = ("name", "x", "y")
+_EXTENSOMETER_KEYS = ("name", "a", "b")
+
+
+class ConfigError(InvalidInputError):
+    """A measurement configuration (file or inline options) is not valid."""
+
+
+def _kind(value: Any) -> str:
+    """Name of a value's type as a TOML user would call it."""
+    return {
+        bool: "boolean",
+        int: "integer",
+        float: "float",
+        str: "string",
+        list: "array",
+        dict: "table",
+    }.get(type(value), type(value).__name__)
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _suggest(key: str, valid: Iterable[str]) -> str:
+    valid = list(valid)
+    same = [name for name in valid if name.lower() == key.lower()]
+    close = same or difflib.get_close_matches(key, valid, n=1, cutoff=0.6)
+    return f"; did you mean {close[0]!r}?" if close else ""
+
+
+def _check_keys(table: Mapping[str, Any], valid: tuple[str, ...], where: str) -> None:
+    for key in table:
+        if key not in valid:
+            raise ConfigError(
+                f"{where}unknown key {key!r}{_suggest(key, valid)} (valid keys: {', '.join(valid)})"
+            )
+
+
+@dataclass(frozen=True)
+class MeasurementConfig:
+    """What to measure: subsets, upsampling, mode, scale, points and extensometers.
+
+    Construction validates everything that can be checked without a frame; an invalid
+    combination raises :class:`ConfigError`.
+
+    Parameters
+    ----------
+    subset : int, optional
+        N, the subset side in px, an integer ≥ 8 (default 64).
+    upsample : int, optional
+        κ: displacements on a grid of ``1 / upsample`` px, an integer ≥ 1 (default 100).
+    mode : {"small", "large"}, optional
+        Small- (Eulerian) or large-displacement (Lagrangian) mode, default ``"small"``.
+    px_per_mm : float, optional
+        Pixels per millimetre, > 0; when set, lengths are reported in mm.
+    reference_point : str, optional
+        Name of a point on a stationary background whose motion is subtracted.
+    points : tuple of Point, optional
+        The tracked points, with unique names. May be empty in a file whose points are
+        given on the command line.
+    extensometers : tuple of Extensometer, optional
+        Extensometers between named points, with unique names.
+
+    Raises
+    ------
+    ConfigError
+        For a value out of range, a duplicate name or a name that is not a point.
+    """
+
+    subset: int = 64
+    upsample: int = 100
+    mode: Mode = "small"
+    px_per_mm: float | None = None
+    reference_point: str | None = None
+    points: tuple[Point, ...] = field(default=())
+    extensometers: tuple[Extensometer, ...] = field(default=())
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.subset, int) or isinstance(self.subset, bool):
+            raise ConfigError(
+                f"subset must be an integer ≥ {MIN_SUBSET} (px), got {self.subset!r} "
+                f"({_kind(self.subset)})"
+            )
+        if self.subset < MIN_SUBSET:
+            raise ConfigError(
+                f"subset must be an integer ≥ {MIN_SUBSET} (px), got {self.subset}; "
+                "64 is a good start"
+            )
+        if not isinstance(self.upsample, int) or isinstance(self.upsample, bool):
+            raise ConfigError(
+                f"upsample must be an integer ≥ 1, got {self.upsample!r} ({_kind(self.upsample)})"
+            )
+        if self.upsample < 1:
+            raise ConfigError(f"upsample must be an integer ≥ 1, got {self.upsample}")
+        if self.mode not in MODES:
+            hint = _suggest(self.mode, MODES) if isinstance(self.mode, str) else ""
+            raise ConfigError(f"mode must be 'small' or 'large', got {self.mode!r}{hint}")
+        if self.px_per_mm is not None:
+            value = self.px_per_mm
+            if not _is_number(value) or not math.isfinite(value) or not value > 0:
+                raise ConfigError(
+                    f"px_per_mm must be a positive number of pixels per millimetre, got {value!r}"
+                )
+            object.__setattr__(self, "px_per_mm", float(value))
+        points = tuple(self.points)
+        extensometers = tuple(self.extensometers)
+        object.__setattr__(self, "points", points)
+        object.__setattr__(self, "extensometers", extensometers)
+
+        names: list[str] = []
+        for k, point in enumerate(points):
+            if not isinstance(point, Point):
+                raise ConfigError(f"points[{k}] must be a Point, got {point!r}")
+            if point.name in names:
+                raise ConfigError(
+                    f"points[{k}]: two points are named {point.name!r}; names must be unique"
+                )
+            names.append(point.name)
+        gauges: list[str] = []
+        for k, gauge in enumerate(extensometers):
+            if not isinstance(gauge, Extensometer):
+                raise ConfigError(f"extensometers[{k}] must be an Extensometer, got {gauge!r}")
+            if gauge.name in gauges:
+                raise ConfigError(
+                    f"extensometers[{k}]: two extensometers are named {gauge.name!r}; "
+                    "names must be unique"
+                )
+            gauges.append(gauge.name)
+            for end in ("a", "b"):
+                target = getattr(gauge, end)
+                if target not in names:
+                    raise ConfigError(
+                        f"extensometers[{k}] ({gauge.name!r}): {end} = {target!r} is not a "
+                        f"point{_suggest(target, names)}; points are {names}"
+                    )
+        if self.reference_point is not None and self.reference_point not in names:
+            raise ConfigError(
+                f"reference_point {self.reference_point!r} is not a point"
+                f"{_suggest(str(self.reference_point), names)}; points are {names}"
+            )
+
+    def as_dict(self) -> dict[str, Any]:
+        """Return the configuration with the keys of the TOML file.
+
+        Optional values that are not set are left out (TOML has no null), so the
+        result serialises to both JSON (for ``meta.json``) and TOML.
+
+        Returns
+        -------
+        dict
+            ``subset``, ``upsample``, ``mode``, ``px_per_mm`` and ``reference_point``
+            when set, ``points`` (list of ``{name, x, y}``) and ``extensometers`` (list of
+            ``{name, a, b}``).
+        """
+        data: dict[str, Any] = {
+            "subset": self.subset,
+            "upsample": self.upsample,
+            "mode": self.mode,
+        }
+        if self.px_per_mm is not None:
+            data["px_per_mm"] = self.px_per_mm
+        if self.reference_point is not None:
+            data["reference_point"] = self.reference_point
+        data["points"] = [{"name": p.name, "x": p.x, "y": p.y} for p in self.points]
+        data["extensometers"] = [{"name": e.name, "a": e.a, "b": e.b} for e in self.extensometers]
+        return data
+
+    def to_toml(self) -> str:
+        """Return the configuration as the text of a TOML file that loads back equal.
+
+        Returns
+        -------
+        str
+            TOML text with the keys of :meth:`as_dict`.
+        """
+        data = self.as_dict()
+        lines = [f"{key} = {_toml_value(data[key])}" for key in _TOP_KEYS[:5] if key in data]
+        lines += [f"{key} = []" for key in _TOP_KEYS[5:] if not data[key]]
+        for point in data["points"]:
+            lines += ["", "[[points]]"]
+            lines += [f"{key} = {_toml_value(point[key])}" for key in _POINT_KEYS]
+        for gauge in data["extensometers"]:
+            lines += ["", "[[extensometers]]"]
+            lines += [f"{key} = {_toml_value(gauge[key])}" for key in _EXTENSOMETER_KEYS]
+        return "\n".join(lines) + "\n"
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, str):
+        escaped = []
+        for char in value:
+            if char in '"\\':
+                escaped.append("\\" + char)
+            elif ord(char) < 0x20 or ord(char) == 0x7F:
+                escaped.append(f"\\u{ord(char):04x}")
+            else:
+                escaped.append(char)
+        return '"' + "".join(escaped) + '"'
+    if isinstance(value, float):
+        return repr(value)  # shortest round-trip form, valid TOML ("1e-05", "120.0")
+    return str(value)
+
+
+def _number(table: Mapping[str, Any], key: str, where: str) -> float:
+    if key not in table:
+        raise ConfigError(f"{where}missing {key!r}: give the position in px, e.g. {key} = 120.0")
+    value = table[key]
+    if not _is_number(value) or not math.isfinite(value):
+        raise ConfigError(
+            f"{where}{key} must be a finite number (px), got {value!r} ({_kind(value)})"
+        )
+    return float(value)
+
+
+def _name(table: Mapping[str, Any], key: str, where: str) -> str:
+    if key not in table:
+        raise ConfigError(f"{where}missing {key!r}")
+    value = table[key]
+    if not isinstance(value, str):
+        raise ConfigError(f"{where}{key} must be a string, got {value!r} ({_kind(value)})")
+    return value
+
+
+def _tables(data: Mapping[str, Any], key: str) -> list[Mapping[str, Any]]:
+    value = data.get(key, [])
+    hint = f"write each entry as a [[{key}]] table"
+    if not isinstance(value, list):
+        raise ConfigError(f"{key} must be an array of tables, got {_kind(value)}; {hint}")
+    for k, entry in enumerate(value):
+        if not isinstance(entry, dict):
+            raise ConfigError(f"{key}[{k}] must be a table, got {entry!r}; {hint}")
+    return value
+
+
+def _from_dict(data: Mapping[str, Any]) -> MeasurementConfig:
+    """Build a configuration from parsed TOML, checking keys and types entry by entry."""
+    _check_keys(data, _TOP_KEYS, "")
+    points = []
+    for k, entry in enumerate(_tables(data, "points")):
+        label = entry.get("name")
+        where = f"points[{k}]" + (f" ({label!r})" if isinstance(label, str) else "") + ": "
+        _check_keys(entry, _POINT_KEYS, where)
+        name = _name(entry, "name", where)
+        x, y = _number(entry, "x", where), _number(entry, "y", where)
+        try:
+            points.append(Point(name, x, y))
+        except InvalidInputError as error:
+            raise ConfigError(f"{where}{error}") from None
+    extensometers = []
+    for k, entry in enumerate(_tables(data, "extensometers")):
+        label = entry.get("name")
+        where = f"extensometers[{k}]" + (f" ({label!r})" if isinstance(label, str) else "") + ": "
+        _check_keys(entry, _EXTENSOMETER_KEYS, where)
+        name, a, b = (_name(entry, key, where) for key in _EXTENSOMETER_KEYS)
+        try:
+            extensometers.append(Extensometer(name, a, b))
+        except InvalidInputError as error:
+            raise ConfigError(f"{where}{error}") from None
+    reference = data.get("reference_point")
+    if reference is not None and not isinstance(reference, str):
+        raise ConfigError(
+            f"reference_point must be the name of a point (a string), got {reference!r} "
+            f"({_kind(reference)})"
+        )
+    defaults = MeasurementConfig()
+    return MeasurementConfig(
+        subset=data.get("subset", defaults.subset),
+        upsample=data.get("upsample", defaults.upsample),
+        mode=data.get("mode", defaults.mode),
+        px_per_mm=data.get("px_per_mm"),
+        reference_point=reference,
+        points=tuple(points),
+        extensometers=tuple(extensometers),
+    )
+
+
+def load_config(path: str | os.PathLike[str]) -> MeasurementConfig:
+    """Read and validate a measurement configuration file (TOML, DESIGN.md).
+
+    Parameters
+    ----------
+    path : str or path-like
+        The ``.toml`` file.
+
+    Returns
+    -------
+    MeasurementConfig
+        The validated configuration; keys left out take their defaults.
+
+    Raises
+    ------
+    ConfigError
+        When the file is missing, is not valid TOML (the message gives the line and
+        column), has an unknown key (with the closest valid one), a value of the wrong
+        type or out of range, a duplicate name, or names a point that does not exist.
+    """
+    path = Path(path)
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such configuration file") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: is a folder; give the path of a .toml file") from None
+    except UnicodeDecodeError as error:
+        raise ConfigError(f"{path}: not a UTF-8 text file ({error})") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as error:
+        raise ConfigError(f"{path}: TOML syntax error: {error}") from None
+    try:
+        return _from_dict(data)
+    except ConfigError as error:
+        raise ConfigError(f"{path}: {error}") from None
+
+
+def _split(text: Any, option: str, form: str, example: str) -> tuple[str, list[str]]:
+    usage = f"{option} expects {form}, for example {option} {example}"
+    if not isinstance(text, str) or text.count("=") != 1:
+        raise ConfigError(f"{usage}; got {text!r}")
+    name, _, rest = text.partition("=")
+    parts = [part.strip() for part in rest.split(",")]
+    if not name.strip() or len(parts) != 2 or not all(parts):
+        raise ConfigError(f"{usage}; got {text!r}")
+    return name.strip(), parts
+
+
+def parse_point(text: str) -> Point:
+    """Parse the command line's inline point, ``NAME=X,Y`` (px).
+
+    Parameters
+    ----------
+    text : str
+        For example ``"p1=120,200"``; spaces around the parts are ignored.
+
+    Returns
+    -------
+    Point
+        The point.
+
+    Raises
+    ------
+    ConfigError
+        When the text is not of the form ``NAME=X,Y`` with finite numbers.
+
+    Examples
+    --------
+    >>> parse_point("p1=120,200.5")
+    Point(name='p1', x=120.0, y=200.5)
+    """
+    name, parts = _split(text, "--point", "NAME=X,Y (px)", "p1=120,200")
+    coordinates = []
+    for axis, part in zip("xy", parts, strict=True):
+        try:
+            value = float(part)
+        except ValueError:
+            value = math.nan
+        if not math.isfinite(value):
+            raise ConfigError(
+                f"--point expects NAME=X,Y (px), for example --point p1=120,200; in {text!r} "
+                f"{axis} = {part!r} is not a finite number"
+            )
+        coordinates.append(value)
+    try:
+        return Point(name, coordinates[0], coordinates[1])
+    except InvalidInputError as error:
+        raise ConfigError(f"--point {text!r}: {error}") from None
+
+
+def parse_extensometer(text: str) -> Extensometer:
+    """Parse the command line's inline extensometer, ``NAME=A,B`` (two point names).
+
+    Parameters
+    ----------
+    text : str
+        For example ``"e1=p1,p2"``.
+
+    Returns
+    -------
+    Extensometer
+        The extensometer; whether its points exist is checked by :func:`merge`.
+
+    Raises
+    ------
+    ConfigError
+        When the text is not of the form ``NAME=A,B``.
+
+    Examples
+    --------
+    >>> parse_extensometer("e1=p1,p2")
+    Extensometer(name='e1', a='p1', b='p2')
+    """
+    name, (a, b) = _split(text, "--extensometer", "NAME=A,B (two point names)", "e1=p1,p2")
+    try:
+        return Extensometer(name, a, b)
+    except InvalidInputError as error:
+        raise ConfigError(f"--extensometer {text!r}: {error}") from None
+
+
+def merge(
+    config: MeasurementConfig | None,
+    *,
+    subset: int | None = None,
+    upsample: int | None = None,
+    mode: Mode | None = None,
+    px_per_mm: float | None = None,
+    reference_point: str | None = None,
+    points: Iterable[Point] = (),
+    extensometers: Iterable[Extensometer] = (),
+) -> MeasurementConfig:
+    """Lay inline options over a configuration (from a file, or the defaults).
+
+    Scalars that are not None replace the configuration's; points and extensometers are
+    appended to its own. The result is validated as a whole.
+
+    Parameters
+    ----------
+    config : MeasurementConfig or None
+        The configuration from a file, or None for the defaults.
+    subset, upsample, mode, px_per_mm, reference_point : optional
+        Replacements, ignored when None.
+    points : iterable of Point, optional
+        Points to add (for example from :func:`parse_point`).
+    extensometers : iterable of Extensometer, optional
+        Extensometers to add; they may name points of the file or of ``points``.
+
+    Returns
+    -------
+    MeasurementConfig
+        The merged, validated configuration.
+
+    Raises
+    ------
+    ConfigError
+        When the merged whole is not valid, for example an inline point with the name of
+        one in the file.
+    """
+    base = config if config is not None else MeasurementConfig()
+    try:
+        return MeasurementConfig(
+            subset=base.subset if subset is None else subset,
+            upsample=base.upsample if upsample is None else upsample,
+            mode=base.mode if mode is None else mode,
+            px_per_mm=base.px_per_mm if px_per_mm is None else px_per_mm,
+            reference_point=base.reference_point if reference_point is None else reference_point,
+            points=(*base.points, *points),
+            extensometers=(*base.extensometers, *extensometers),
+        )
+    except ConfigError as error:
+        source = "config file and inline options" if config is not None else "inline options"
+        raise ConfigError(f"{source}: {error}") from None

@@ -1,0 +1,340 @@
+"""The TOML measurement configuration: parsing, validation messages, inline options, merge."""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from rtcorr import Extensometer, InvalidInputError, Point
+from rtcorr.io.config import (
+    ConfigError,
+    MeasurementConfig,
+    load_config,
+    merge,
+    parse_extensometer,
+    parse_point,
+)
+
+# The example of DESIGN.md, verbatim.
+DESIGN_EXAMPLE = """\
+subset = 64          # N, px
+upsample = 100       # κ, 1/px
+mode = "small"       # or "large"
+px_per_mm = 22.89    # optional
+reference_point = "fixed"   # optional: a point on a stationary background
+
+[[points]]
+name = "fixed"
+x = 40.0
+y = 40.0
+
+[[points]]
+name = "p1"
+x = 120.0
+y = 200.0
+
+[[points]]
+name = "p2"
+x = 420.0
+y = 200.0
+
+[[extensometers]]
+name = "e1"
+a = "p1"
+b = "p2"
+"""
+
+POINTS = """
+[[points]]
+name = "p1"
+x = 120.0
+y = 200.0
+
+[[points]]
+name = "p2"
+x = 420
+y = 200
+"""
+
+
+def write(tmp_path: Path, text: str, name: str = "config.toml") -> Path:
+    path = tmp_path / name
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+def test_design_example(tmp_path: Path) -> None:
+    config = load_config(write(tmp_path, DESIGN_EXAMPLE))
+    assert config == MeasurementConfig(
+        subset=64,
+        upsample=100,
+        mode="small",
+        px_per_mm=22.89,
+        reference_point="fixed",
+        points=(Point("fixed", 40, 40), Point("p1", 120, 200), Point("p2", 420, 200)),
+        extensometers=(Extensometer("e1", "p1", "p2"),),
+    )
+    # as_dict has the keys of the file and goes to meta.json (JSON) as it is.
+    data = config.as_dict()
+    assert data == tomllib.loads(DESIGN_EXAMPLE)
+    assert json.loads(json.dumps(data)) == data
+
+
+def test_defaults_and_integers(tmp_path: Path) -> None:
+    config = load_config(write(tmp_path, POINTS))
+    assert (config.subset, config.upsample, config.mode) == (64, 100, "small")
+    assert config.px_per_mm is None
+    assert config.reference_point is None
+    assert config.points[1] == Point("p2", 420.0, 200.0)
+    assert isinstance(config.points[1].x, float)
+    assert "px_per_mm" not in config.as_dict()
+    assert load_config(write(tmp_path, "")) == MeasurementConfig()
+
+
+def test_large_mode_and_integer_scale(tmp_path: Path) -> None:
+    config = load_config(write(tmp_path, 'mode = "large"\npx_per_mm = 10\n' + POINTS))
+    assert config.mode == "large"
+    assert config.px_per_mm == 10.0
+    assert isinstance(config.px_per_mm, float)
+
+
+@pytest.mark.parametrize(
+    ("text", "fragments"),
+    [
+        ("subest = 32", ["unknown key 'subest'", "did you mean 'subset'?", "valid keys"]),
+        ("Mode = 'large'", ["unknown key 'Mode'", "did you mean 'mode'?"]),
+        ("subset = 4", ["subset must be an integer ≥ 8", "got 4"]),
+        ("subset = 0", ["subset must be an integer ≥ 8", "got 0"]),
+        ("subset = 64.0", ["subset must be an integer", "64.0", "float"]),
+        ("subset = '64'", ["subset must be an integer", "'64'", "string"]),
+        ("subset = true", ["subset must be an integer", "True"]),
+        ("upsample = 0", ["upsample must be an integer ≥ 1", "got 0"]),
+        ("upsample = 2.5", ["upsample must be an integer", "2.5"]),
+        ("mode = 'smal'", ["mode must be 'small' or 'large'", "'smal'", "did you mean 'small'"]),
+        ("mode = 3", ["mode must be 'small' or 'large'", "got 3"]),
+        ("px_per_mm = 0", ["px_per_mm must be a positive number", "got 0"]),
+        ("px_per_mm = -2.5", ["px_per_mm must be a positive number", "-2.5"]),
+        ("px_per_mm = nan", ["px_per_mm must be a positive number", "nan"]),
+        ("px_per_mm = 'x'", ["px_per_mm must be a positive number", "'x'"]),
+        ("reference_point = 'fixd'" + POINTS, ["reference_point 'fixd' is not a point"]),
+        ("reference_point = 1" + POINTS, ["reference_point must be the name of a point", "1"]),
+        ("points = 3", ["points must be an array of tables", "[[points]]"]),
+        ("points = [1, 2]", ["points[0] must be a table", "[[points]]"]),
+        ("[[points]]\nname = 'p1'\nx = 1.0", ["points[0] ('p1')", "missing 'y'"]),
+        ("[[points]]\nname = 'p1'\ny = 1.0", ["points[0] ('p1')", "missing 'x'"]),
+        ("[[points]]\nx = 1.0\ny = 2.0", ["points[0]", "missing 'name'"]),
+        ("[[points]]\nname = 'p1'\nx = 'a'\ny = 2.0", ["points[0] ('p1')", "x must be", "'a'"]),
+        ("[[points]]\nname = 'p1'\nx = inf\ny = 2.0", ["x must be a finite number", "inf"]),
+        ("[[points]]\nname = 'p1'\nX = 1\ny = 2", ["unknown key 'X'", "did you mean 'x'?"]),
+        ("[[points]]\nname = 'p 1'\nx = 1\ny = 2", ["points[0] ('p 1')", "without spaces"]),
+        ("[[points]]\nname = 7\nx = 1\ny = 2", ["points[0]", "name must be a string", "7"]),
+        (
+            POINTS + "[[points]]\nname = 'p1'\nx = 1\ny = 2",
+            ["points[2]", "two points are named 'p1'"],
+        ),
+        (
+            POINTS + "[[extensometers]]\nname = 'e1'\na = 'p1'\nb = 'p3'",
+            ["extensometers[0] ('e1')", "b = 'p3' is not a point", "['p1', 'p2']"],
+        ),
+        (
+            POINTS + "[[extensometers]]\nname = 'e1'\na = 'p1'\nb = 'p1'",
+            ["extensometers[0] ('e1')", "two different points"],
+        ),
+        (
+            POINTS + "[[extensometers]]\nname = 'e1'\na = 'p1'",
+            ["extensometers[0] ('e1')", "missing 'b'"],
+        ),
+        (
+            POINTS + "[[extensometers]]\nname = 'e1'\na = 'p1'\nb = 'p2'\nc = 'p2'",
+            ["extensometers[0] ('e1')", "unknown key 'c'", "valid keys: name, a, b"],
+        ),
+        (
+            POINTS + "[[extensometers]]\nname='e'\na='p1'\nb='p2'\n"
+            "[[extensometers]]\nname='e'\na='p2'\nb='p1'",
+            ["extensometers[1]", "two extensometers are named 'e'"],
+        ),
+        ("subset = 64\nmode = small\n", ["TOML syntax error", "line 2, column 8"]),
+        ("[[points]\nname = 'a'", ["TOML syntax error", "line 1"]),
+    ],
+)
+def test_invalid_files(tmp_path: Path, text: str, fragments: list[str]) -> None:
+    path = write(tmp_path, text, "bad.toml")
+    with pytest.raises(ConfigError) as caught:
+        load_config(path)
+    message = str(caught.value)
+    assert message.startswith(f"{path}: ")
+    for fragment in fragments:
+        assert fragment in message
+
+
+def test_missing_file_and_folder(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="no such configuration file"):
+        load_config(tmp_path / "absent.toml")
+    with pytest.raises(ConfigError, match="is a folder"):
+        load_config(tmp_path)
+    (tmp_path / "latin1.toml").write_bytes(b"mode = '\xe9'")
+    with pytest.raises(ConfigError, match="not a UTF-8 text file"):
+        load_config(tmp_path / "latin1.toml")
+
+
+def test_config_error_is_an_invalid_input_error() -> None:
+    assert issubclass(ConfigError, InvalidInputError)
+    assert issubclass(ConfigError, ValueError)
+
+
+def test_constructor_validates() -> None:
+    with pytest.raises(ConfigError, match="subset must be an integer ≥ 8"):
+        MeasurementConfig(subset=7)
+    with pytest.raises(ConfigError, match=r"points\[0\] must be a Point"):
+        MeasurementConfig(points=(("p", 1, 2),))  # type: ignore[arg-type]
+    config = MeasurementConfig(points=[Point("p", 1, 2)])  # type: ignore[arg-type]
+    assert config.points == (Point("p", 1, 2),)
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        ("p1=120,200", Point("p1", 120, 200)),
+        (" p1 = 120.5 , -3e1 ", Point("p1", 120.5, -30)),
+        ("a_b=0,0", Point("a_b", 0, 0)),
+    ],
+)
+def test_parse_point(text: str, expected: Point) -> None:
+    assert parse_point(text) == expected
+
+
+@pytest.mark.parametrize(
+    ("text", "fragment"),
+    [
+        ("p1", "--point expects NAME=X,Y (px), for example --point p1=120,200; got 'p1'"),
+        ("p1=120", "got 'p1=120'"),
+        ("p1=1,2,3", "got 'p1=1,2,3'"),
+        ("=1,2", "got '=1,2'"),
+        ("p1=1=2,3", "got 'p1=1=2,3'"),
+        ("p1=a,2", "x = 'a' is not a finite number"),
+        ("p1=1,nan", "y = 'nan' is not a finite number"),
+        ("p 1=1,2", "without spaces"),
+    ],
+)
+def test_parse_point_errors(text: str, fragment: str) -> None:
+    with pytest.raises(ConfigError) as caught:
+        parse_point(text)
+    assert fragment in str(caught.value)
+
+
+def test_parse_extensometer() -> None:
+    assert parse_extensometer("e1=p1,p2") == Extensometer("e1", "p1", "p2")
+    assert parse_extensometer(" e1 = p1 , p2 ") == Extensometer("e1", "p1", "p2")
+    for text in ("e1", "e1=p1", "e1=p1,p2,p3", "e1=,p2"):
+        with pytest.raises(ConfigError, match="--extensometer expects NAME=A,B") as caught:
+            parse_extensometer(text)
+        assert repr(text) in str(caught.value)
+    with pytest.raises(ConfigError, match="two different points"):
+        parse_extensometer("e1=p1,p1")
+
+
+def test_merge_without_file() -> None:
+    config = merge(
+        None,
+        points=[parse_point("p1=120,200"), parse_point("p2=420,200")],
+        extensometers=[parse_extensometer("e1=p1,p2")],
+        subset=32,
+        mode="large",
+    )
+    assert config.subset == 32
+    assert config.mode == "large"
+    assert config.upsample == 100
+    assert [p.name for p in config.points] == ["p1", "p2"]
+    assert merge(None) == MeasurementConfig()
+
+
+def test_merge_over_a_file(tmp_path: Path) -> None:
+    base = load_config(write(tmp_path, DESIGN_EXAMPLE))
+    merged = merge(
+        base,
+        upsample=20,
+        px_per_mm=None,  # None keeps the file's value
+        points=[parse_point("p3=600,200")],
+        extensometers=[parse_extensometer("e2=p1,p3"), parse_extensometer("e3=fixed,p2")],
+    )
+    assert merged.upsample == 20
+    assert merged.subset == 64
+    assert merged.px_per_mm == 22.89
+    assert merged.reference_point == "fixed"
+    assert [p.name for p in merged.points] == ["fixed", "p1", "p2", "p3"]
+    assert [e.name for e in merged.extensometers] == ["e1", "e2", "e3"]
+    assert base.upsample == 100  # the file's configuration is left as it was
+    assert merge(base) == base
+
+
+def test_merge_validates_the_whole(tmp_path: Path) -> None:
+    base = load_config(write(tmp_path, DESIGN_EXAMPLE))
+    with pytest.raises(ConfigError, match="two points are named 'p1'") as caught:
+        merge(base, points=[parse_point("p1=1,2")])
+    assert "config file and inline options" in str(caught.value)
+    with pytest.raises(ConfigError, match="b = 'p9' is not a point"):
+        merge(base, extensometers=[parse_extensometer("e2=p1,p9")])
+    with pytest.raises(ConfigError, match="inline options: subset must be"):
+        merge(None, subset=4)
+    with pytest.raises(ConfigError, match="reference_point 'p9' is not a point"):
+        merge(base, reference_point="p9")
+
+
+# -- round trip: as_dict → TOML → load_config -------------------------------------------
+
+_NAME = st.text(
+    st.characters(exclude_categories=("Cs",), exclude_characters=",=\n\r\t "),
+    min_size=1,
+    max_size=6,
+)
+_COORD = st.floats(allow_nan=False, allow_infinity=False)
+
+
+@st.composite
+def configs(draw: st.DrawFn) -> MeasurementConfig:
+    names = draw(st.lists(_NAME, min_size=0, max_size=5, unique=True))
+    points = tuple(Point(name, draw(_COORD), draw(_COORD)) for name in names)
+    extensometers: list[Extensometer] = []
+    if len(names) >= 2:
+        gauge_names = draw(st.lists(_NAME, max_size=4, unique=True))
+        for gauge in gauge_names:
+            a, b = draw(st.lists(st.sampled_from(names), min_size=2, max_size=2, unique=True))
+            extensometers.append(Extensometer(gauge, a, b))
+    return MeasurementConfig(
+        subset=draw(st.integers(8, 4096)),
+        upsample=draw(st.integers(1, 10_000)),
+        mode=draw(st.sampled_from(["small", "large"])),
+        px_per_mm=draw(st.none() | st.floats(min_value=0, exclude_min=True, allow_infinity=False)),
+        reference_point=draw(st.none() | st.sampled_from(names)) if names else None,
+        points=points,
+        extensometers=tuple(extensometers),
+    )
+
+
+@settings(max_examples=150, deadline=None)
+@given(config=configs())
+def test_toml_round_trip(
+    tmp_path_factory: pytest.TempPathFactory, config: MeasurementConfig
+) -> None:
+    text = config.to_toml()
+    assert tomllib.loads(text) == config.as_dict()
+    path = tmp_path_factory.mktemp("round_trip") / "config.toml"
+    path.write_text(text, encoding="utf-8")
+    assert load_config(path) == config
+    assert json.loads(json.dumps(config.as_dict())) == config.as_dict()
+
+
+def test_toml_escapes_awkward_names(tmp_path: Path) -> None:
+    names = ['q"uote', "back\\slash", "del\x7f", "ctl\x01", "émoji😀", "#hash", "[x]"]
+    config = MeasurementConfig(
+        points=tuple(Point(name, k, -k) for k, name in enumerate(names)),
+        extensometers=(Extensometer("e\\1", names[0], names[4]),),
+        reference_point=names[1],
+        px_per_mm=1e-5,
+    )
+    assert load_config(write(tmp_path, config.to_toml())) == config
