@@ -54,6 +54,7 @@ class MemorySequence(FrameSequence):
 
     @classmethod
     def probe(cls, source: str) -> str | None:
+        """Decline every path: this source is only made in memory."""
         return "only made in memory"
 
     def __len__(self) -> int:

@@ -19,7 +19,9 @@ EXPECTED = {
     "SubsetOutOfBoundsError",
     "Tracker",
     "__version__",
+    "open_source",
     "prepare_references",
+    "read_results",
     "register",
     "register_many",
 }

@@ -21,6 +21,8 @@ from rtcorr.core.registration import (
     register_many,
 )
 from rtcorr.core.tracking import Sample, Tracker
+from rtcorr.io.recorders import read_results
+from rtcorr.io.sources import open_source
 
 __all__ = [
     "DegenerateSubsetWarning",
@@ -37,7 +39,9 @@ __all__ = [
     "SubsetOutOfBoundsError",
     "Tracker",
     "__version__",
+    "open_source",
     "prepare_references",
+    "read_results",
     "register",
     "register_many",
 ]
