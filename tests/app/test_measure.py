@@ -80,8 +80,9 @@ def test_synth_then_measure_matches_the_truth(tmp_path: Path, fmt: str, depth: i
         tmp_path, fmt, "harmonic&amplitude_u=1.5&amplitude_v=-1&frequency=5", depth=depth
     )
     out = tmp_path / "results"
+    rate = ["--fps", "100"] if fmt in ("png", "tiff") else []
     result = RUNNER.invoke(
-        app, ["measure", str(source), "--out", str(out), "--upsample", "1000", *POINTS]
+        app, ["measure", str(source), "--out", str(out), "--upsample", "1000", *POINTS, *rate]
     )
     assert result.exit_code == 0, result.output
     measured = read_results(out)
@@ -92,11 +93,7 @@ def test_synth_then_measure_matches_the_truth(tmp_path: Path, fmt: str, depth: i
             column = f"{name}_{axis}"
             expected = truth[column] - truth[column][0]  # the first frame is the reference
             np.testing.assert_allclose(measured[column], expected, atol=0.003)
-    if fmt in ("png", "tiff"):
-        # A folder of images records no frame rate a reader must trust: no times.
-        assert np.isnan(measured["time_s"]).all()
-    else:
-        np.testing.assert_allclose(measured["time_s"], truth["time_s"], atol=1e-6)
+    np.testing.assert_allclose(measured["time_s"], truth["time_s"], atol=1e-6)
     np.testing.assert_allclose(measured["gauge_strain"], 0.0, atol=2e-5)
     assert (out / "plot.png").stat().st_size > 1000
     assert "complete: 12 frames" in result.output
@@ -209,6 +206,7 @@ def test_help_is_complete() -> None:
         "--duration",
         "--rate",
         "--save-frames",
+        "--fps",
         "--realtime",
     ):
         assert option in measure.output, option

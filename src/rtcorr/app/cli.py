@@ -109,6 +109,9 @@ if typer is not None:
         frames: int | None = typer.Option(None, min=1, help="Measure at most this many frames."),
         duration: float | None = typer.Option(None, help="Measure at most this many seconds."),
         rate: float | None = typer.Option(None, help="Sampling rate, Hz (skip frames between)."),
+        fps: float | None = typer.Option(
+            None, help="Frame rate, Hz, of a source that records none (image folders)."
+        ),
         save_frames: bool = typer.Option(False, help="Also save the frames, losslessly."),
         realtime: bool = typer.Option(
             False, help="Replay a recording at its recorded frame rate, as a live camera."
@@ -132,6 +135,7 @@ if typer is not None:
             frames=frames,
             duration=duration,
             rate=rate,
+            fps=fps,
             save_frames=save_frames,
             realtime=realtime,
             plot=plot,

@@ -40,6 +40,7 @@ def run_measure(
     frames: int | None = None,
     duration: float | None = None,
     rate: float | None = None,
+    fps: float | None = None,
     save_frames: bool = False,
     realtime: bool = False,
     plot: bool = True,
@@ -68,6 +69,7 @@ def run_measure(
             frames=frames,
             duration=duration,
             rate=rate,
+            fps=fps,
             save_frames=save_frames,
             realtime=realtime,
             plot=plot,
@@ -91,6 +93,7 @@ def _run(
     frames: int | None,
     duration: float | None,
     rate: float | None,
+    fps: float | None,
     save_frames: bool,
     realtime: bool,
     plot: bool,
@@ -111,7 +114,7 @@ def _run(
                 "no points to measure: give --point NAME=X,Y (repeatable) or a --config file"
             )
         limits = Limits(frames=frames, duration=duration, rate=rate)
-        opened = open_source(source)
+        opened = open_source(source) if fps is None else open_source(source, fps=fps)
     except (RtcorrError, OSError) as error:
         sys.stderr.write(f"rtcorr measure: {error}\n")
         return 2
