@@ -100,9 +100,55 @@ def demo_figure() -> None:
     figure.savefig(HERE / "demo.png", dpi=110)
 
 
+def measure_figure() -> None:
+    """Run ``rtcorr synth`` then ``rtcorr measure`` and keep the plot they draw."""
+    import shutil
+    import tempfile
+
+    from typer.testing import CliRunner
+
+    from rtcorr.app.cli import app
+
+    runner = CliRunner()
+    with tempfile.TemporaryDirectory() as folder:
+        synth = runner.invoke(
+            app,
+            [
+                "synth",
+                "--out",
+                f"{folder}/seq",
+                "--format",
+                "ffv1",
+                "--frames",
+                "200",
+                "--motion",
+                "harmonic+strain&amplitude_v=2&frequency=1&exx_rate=0.01",
+            ],
+        )
+        assert synth.exit_code == 0, synth.output
+        measure = runner.invoke(
+            app,
+            [
+                "measure",
+                f"{folder}/seq/sequence.mkv",
+                "--out",
+                f"{folder}/results",
+                "-p",
+                "left=160,240",
+                "-p",
+                "right=480,240",
+                "-e",
+                "gauge=left,right",
+            ],
+        )
+        assert measure.exit_code == 0, measure.output
+        shutil.copy(f"{folder}/results/plot.png", HERE / "measure.png")
+
+
 if __name__ == "__main__":
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         bias_figure()
         demo_figure()
-    print(f"wrote {HERE / 'bias.png'} and {HERE / 'demo.png'}")
+        measure_figure()
+    print(f"wrote bias.png, demo.png and measure.png in {HERE}")
