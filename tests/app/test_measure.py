@@ -361,3 +361,30 @@ def test_the_real_photron_recording_measures(shared_data: Path, tmp_path: Path) 
     assert (results["a_quality"] > 0.9).all()
     meta = json.loads((out / "meta.json").read_text())
     assert meta["source"]["frame_rate"] == pytest.approx(150.0)
+
+
+@pytest.mark.data
+def test_the_real_phantom_cine_measures(shared_data: Path, tmp_path: Path) -> None:
+    source = shared_data / "phantom_cine" / "data_small_cine.cine"
+    out = tmp_path / "cine"
+    result = RUNNER.invoke(
+        app,
+        [
+            "measure",
+            str(source),
+            "-o",
+            str(out),
+            "--subset",
+            "16",
+            "-p",
+            "a=64,16",
+            "-p",
+            "b=192,16",
+        ],
+    )
+    assert result.exit_code == 0, result.output
+    results = read_results(out)
+    assert len(results) == 235
+    assert np.all(np.diff(results.time) > 0)
+    np.testing.assert_allclose(np.median(np.diff(results.time)), 0.01, rtol=1e-6)
+    assert np.isfinite(results["a_u"]).mean() > 0.9
