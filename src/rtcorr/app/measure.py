@@ -10,7 +10,8 @@ from __future__ import annotations
 import logging
 import signal
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from types import FrameType
 from typing import Any
@@ -49,13 +50,8 @@ def run_measure(
 
     Parameters are those of the command; see ``rtcorr measure --help``.
     """
-    handler = logging.StreamHandler(sys.stderr)
-    handler.setFormatter(logging.Formatter("%(levelname)s %(message)s"))
-    logger = logging.getLogger("rtcorr")
-    logger.addHandler(handler)
-    logger.setLevel(logging.INFO)
-    try:
-        return _run(
+    with _log_to_stderr():
+        return _measure(
             source,
             config=config,
             out=out,
@@ -66,48 +62,43 @@ def run_measure(
             upsample=upsample,
             mode=mode,
             px_per_mm=px_per_mm,
-            frames=frames,
-            duration=duration,
-            rate=rate,
+            limits=(frames, duration, rate),
             fps=fps,
             save_frames=save_frames,
             realtime=realtime,
             plot=plot,
         )
+
+
+@contextmanager
+def _log_to_stderr() -> Iterator[None]:
+    """Show rtcorr's log (unreadable frames, lost points) on the current standard error."""
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(levelname)s %(message)s"))
+    logger = logging.getLogger("rtcorr")
+    logger.addHandler(handler)
+    logger.setLevel(logging.INFO)
+    try:
+        yield
     finally:
         logger.removeHandler(handler)
 
 
-def _run(
-    source: str,
-    *,
-    config: Path | None,
-    out: Path,
-    points: Sequence[str],
-    extensometers: Sequence[str],
-    reference_point: str | None,
-    subset: int | None,
-    upsample: int | None,
-    mode: str | None,
-    px_per_mm: float | None,
-    frames: int | None,
-    duration: float | None,
-    rate: float | None,
-    fps: float | None,
-    save_frames: bool,
-    realtime: bool,
-    plot: bool,
+def _measure(
+    source: str, *, limits: tuple[Any, Any, Any], fps: float | None, **options: Any
 ) -> int:
+    frames, duration, rate = limits
+    config, out = options["config"], options["out"]
     try:
         settings = merge(
             load_config(config) if config is not None else None,
-            points=tuple(parse_point(text) for text in points),
-            extensometers=tuple(parse_extensometer(text) for text in extensometers),
-            reference_point=reference_point,
-            subset=subset,
-            upsample=upsample,
-            mode=mode,
-            px_per_mm=px_per_mm,
+            points=tuple(parse_point(text) for text in options["points"]),
+            extensometers=tuple(parse_extensometer(text) for text in options["extensometers"]),
+            reference_point=options["reference_point"],
+            subset=options["subset"],
+            upsample=options["upsample"],
+            mode=options["mode"],
+            px_per_mm=options["px_per_mm"],
         )
         if not settings.points:
             raise RtcorrError(
@@ -124,8 +115,8 @@ def _run(
         settings,
         out,
         limits=limits,
-        save_frames=save_frames,
-        paced=realtime,
+        save_frames=options["save_frames"],
+        paced=options["realtime"],
         listeners=[progress],
     )
 
@@ -147,7 +138,7 @@ def _run(
     results = read_results(summary.folder)
     for line in summary_lines(summary, results):
         sys.stdout.write(line + "\n")
-    if plot and len(results):
+    if options["plot"] and len(results):
         try:
             path = plot_results(results, summary.folder / "plot.png")
             sys.stdout.write(f"plot: {path}\n")
