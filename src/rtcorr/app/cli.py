@@ -188,6 +188,114 @@ if typer is not None:
         typer.echo(f"wrote {written.frames} frames: {written.source}")
         typer.echo(f"truth: {written.truth}")
 
+    def _sizes(text: str, option: str) -> tuple[int, ...]:
+        try:
+            values = tuple(int(part) for part in text.split(",") if part.strip())
+        except ValueError:
+            values = ()
+        if not values:
+            typer.echo(f"{option} takes integers separated by commas, got {text!r}", err=True)
+            raise typer.Exit(2)
+        return values
+
+    def _roi(text: str | None) -> tuple[int, int, int, int] | None:
+        if text is None:
+            return None
+        parts = text.split(",")
+        if len(parts) != 4 or not all(p.strip().lstrip("-").isdigit() for p in parts):
+            typer.echo(f"--roi takes X0,Y0,X1,Y1 in px, got {text!r}", err=True)
+            raise typer.Exit(2)
+        x0, y0, x1, y1 = (int(p) for p in parts)
+        return x0, y0, x1, y1
+
+    @app.command()
+    def pattern(
+        image: Path = typer.Argument(..., help="An image of the speckle pattern."),
+        subset: str = typer.Option("16,32,64", help="Subset sizes N to assess, e.g. 10,30."),
+        roi: str | None = typer.Option(None, help="Region X0,Y0,X1,Y1 in px."),
+        noise: float = typer.Option(1.0, help="Image noise σ, grey levels, for the CRLB."),
+        accuracy: float = typer.Option(
+            0.01, help="Displacement accuracy wanted, px, for the recommended subset."
+        ),
+        json_output: bool = typer.Option(False, "--json", help="Print one JSON object."),
+        plot: Path | None = typer.Option(None, help="Write a PNG sheet here."),
+    ) -> None:
+        """Assess a speckle pattern: gradient, entropy, uniqueness, noise floor per N."""
+        from rtcorr.app.pattern import run_pattern
+
+        raise typer.Exit(
+            run_pattern(
+                image,
+                sizes=_sizes(subset, "--subset"),
+                roi=_roi(roi),
+                noise=noise,
+                accuracy=accuracy,
+                json_output=json_output,
+                plot=plot,
+            )
+        )
+
+    @app.command()
+    def focus(
+        source: str = typer.Argument("camera:opencv:0", help="A camera or a recording."),
+        roi: str | None = typer.Option(None, help="Region X0,Y0,X1,Y1 in px."),
+        frames: int | None = typer.Option(None, min=1, help="Stop after this many frames."),
+    ) -> None:
+        """Print the mean intensity gradient of each frame: maximise it to focus."""
+        from rtcorr.app.pattern import run_focus
+
+        raise typer.Exit(run_focus(source, roi=_roi(roi), frames=frames))
+
+    @app.command()
+    def stretch(
+        image: Path = typer.Argument(..., help="An image of the speckle pattern."),
+        max_strain: float = typer.Option(0.05, help="Largest strain applied."),
+        steps: int = typer.Option(10, min=1, help="Equal strain steps up to it."),
+        subset: str = typer.Option("16,32,64", help="Subset sizes N, e.g. 16,32,64."),
+        upsample: int = typer.Option(100, min=1, help="Upsampling κ."),
+        plot: Path | None = typer.Option(None, help="Write a PNG plot here."),
+        csv: Path | None = typer.Option(None, help="Write the table as CSV here."),
+    ) -> None:
+        """Virtual stretching: deform the pattern by known strains and measure the errors."""
+        from rtcorr.app.stretch import run_stretch
+
+        raise typer.Exit(
+            run_stretch(
+                image,
+                max_strain=max_strain,
+                steps=steps,
+                subsets=_sizes(subset, "--subset"),
+                upsample=upsample,
+                plot=plot,
+                csv=csv,
+            )
+        )
+
+    @app.command()
+    def bias(
+        source: str = typer.Argument(..., help="A static recording or a camera."),
+        subset: str = typer.Option("8,16,32,64,128", help="Subset sizes N."),
+        upsample: str = typer.Option("4,16,64,128", help="Upsampling factors κ."),
+        frames: int = typer.Option(100, min=2, help="Frames to use."),
+        duration: float | None = typer.Option(None, help="Seconds of a live camera to use."),
+        csv: Path | None = typer.Option(None, help="Write the table as CSV here."),
+        plot: Path | None = typer.Option(None, help="Write a PNG plot here."),
+    ) -> None:
+        """Measurement bias study: noise of a static extensometer for each N and κ."""
+        from rtcorr.app.bias import run_bias
+
+        raise typer.Exit(
+            run_bias(
+                source,
+                subsets=_sizes(subset, "--subset"),
+                upsamples=_sizes(upsample, "--upsample"),
+                frames=frames,
+                duration=duration,
+                csv=csv,
+                plot=plot,
+            )
+        )
+
     @app.command()
     def version() -> None:
         """Print the version of rtcorr."""
