@@ -28,6 +28,8 @@ bench: install  ## speed and accuracy against scikit-image, in the same run
 	$(BIN)/python benchmarks/bench_registration.py
 	$(BIN)/python benchmarks/bench_accuracy.py
 	$(BIN)/python benchmarks/bench_measure.py
+	$(BIN)/python benchmarks/bench_pattern.py
+	$(BIN)/python benchmarks/bench_stretch.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache .hypothesis .import_linter_cache
