@@ -297,6 +297,60 @@ if typer is not None:
         )
 
     @app.command()
+    def field(
+        source: str = typer.Argument(..., help="A recording (any source measure reads)."),
+        subset: int = typer.Option(32, help="Subset size N, px."),
+        step: int = typer.Option(16, help="Grid step, px."),
+        out: Path = typer.Option(Path("field"), "--out", "-o", help="Output folder."),
+        roi: str | None = typer.Option(None, help="Region X0,Y0,X1,Y1 in px."),
+        mask: Path | None = typer.Option(None, help="Mask image: non-zero where material is."),
+        mode: str = typer.Option("small", help="'small' or 'large' (grid follows the material)."),
+        strain_window: int = typer.Option(5, help="Strain window W: W × W grid points."),
+        strain: str = typer.Option("green-lagrange", help="'green-lagrange' or 'engineering'."),
+        upsample: int = typer.Option(100, min=1, help="Upsampling κ."),
+        px_per_mm: float | None = typer.Option(None, help="Scale: lengths in mm."),
+        frames: int | None = typer.Option(None, min=1, help="Measure at most this many frames."),
+        workers: int = typer.Option(2, min=1, help="Worker processes (small mode)."),
+        csv: bool = typer.Option(False, "--csv", help="Also write a long-format field.csv."),
+        maps: str | None = typer.Option(
+            None, help="Frames to draw as colour maps, e.g. 0,10,-1 (PNG in the folder)."
+        ),
+        movie: str | None = typer.Option(
+            None, help="Quantity to animate over the sequence (u, v, exx, eyy, exy): MP4."
+        ),
+    ) -> None:
+        """Full-field DIC: a grid of subsets, displacement and strain fields, into field.h5."""
+        from rtcorr.app.field import run_field
+
+        code = run_field(
+            source,
+            subset=subset,
+            step=step,
+            out=out,
+            roi=_roi(roi),
+            mask=mask,
+            mode=mode,
+            strain_window=strain_window,
+            strain=strain,
+            upsample=upsample,
+            px_per_mm=px_per_mm,
+            frames=frames,
+            csv=csv,
+            workers=workers,
+        )
+        if code == 0 and (maps or movie):
+            from rtcorr.app.field_plots import make_movie, plot_maps
+
+            path = out / "field.h5"
+            if maps:
+                chosen = [int(part) for part in maps.split(",") if part.strip()]
+                for written in plot_maps(path, out, frames=chosen):
+                    typer.echo(f"map: {written}")
+            if movie:
+                typer.echo(f"movie: {make_movie(path, out / f'{movie}.mp4', quantity=movie)}")
+        raise typer.Exit(code)
+
+    @app.command()
     def version() -> None:
         """Print the version of rtcorr."""
         from rtcorr import __version__
