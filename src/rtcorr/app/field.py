@@ -473,11 +473,27 @@ def _run(
         path = out / FIELD_FILE
         with FieldWriter(path, grid, attrs=attrs, frames_hint=total) as writer:
             status = _measure(job, opened, writer, total, px_per_mm, workers, progress)
-        if csv and status == 0:
-            write_long_csv(read_field(path), out / CSV_FILE)
+        if status == 0:
+            results = read_field(path)
+            if csv:
+                write_long_csv(results, out / CSV_FILE)
+            sys.stdout.write(_summary(results, path) + "\n")
         return status
     finally:
         opened.close()
+
+
+def _summary(results: Any, path: Path) -> str:
+    """The last frame's fields in a few numbers: mean ± spatial standard deviation."""
+    lines = [f"{len(results)} frames in {path}; last frame, mean ± spatial std:"]
+    for name in ("u", "v", "exx", "eyy", "exy"):
+        values = np.asarray(getattr(results, name)[-1], dtype=np.float64)
+        finite = values[np.isfinite(values)]
+        if finite.size:
+            lines.append(f"  {name:>3} {finite.mean():+.6g} ± {finite.std():.3g}")
+        else:
+            lines.append(f"  {name:>3} (no valid points)")
+    return "\n".join(lines)
 
 
 def _measure(
