@@ -484,7 +484,7 @@ def _run(
 
 
 def _summary(results: Any, path: Path) -> str:
-    """The last frame's fields in a few numbers: mean ± spatial standard deviation."""
+    """Sum up the last frame's fields: mean ± spatial standard deviation."""
     lines = [f"{len(results)} frames in {path}; last frame, mean ± spatial std:"]
     for name in ("u", "v", "exx", "eyy", "exy"):
         values = np.asarray(getattr(results, name)[-1], dtype=np.float64)
