@@ -31,6 +31,7 @@ bench: install  ## speed and accuracy against scikit-image, in the same run
 	$(BIN)/python benchmarks/bench_pattern.py
 	$(BIN)/python benchmarks/bench_stretch.py
 	$(BIN)/python benchmarks/bench_field.py
+	$(BIN)/python benchmarks/bench_batch.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache .hypothesis .import_linter_cache

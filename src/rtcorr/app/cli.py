@@ -350,6 +350,115 @@ if typer is not None:
                 typer.echo(f"movie: {make_movie(path, out / f'{movie}.mp4', quantity=movie)}")
         raise typer.Exit(code)
 
+    def _xy(text: str, option: str) -> tuple[float, float]:
+        parts = text.split(",")
+        try:
+            x, y = (float(part) for part in parts)
+        except ValueError:
+            typer.echo(f"{option} takes X,Y in px, got {text!r}", err=True)
+            raise typer.Exit(2) from None
+        return x, y
+
+    @app.command()
+    def batch(
+        source: str = typer.Argument(..., help="A recording: any sequence source."),
+        config: Path = typer.Option(..., "--config", "-c", help="Measurement config, TOML."),
+        out: Path = typer.Option(Path("results"), "--out", "-o", help="Results folder."),
+        workers: int = typer.Option(2, min=1, help="Worker processes."),
+        scheduler: str | None = typer.Option(
+            None, help="'local' for a local Dask cluster, or a Dask scheduler address."
+        ),
+        chunk: int = typer.Option(256, min=1, help="Frames per task."),
+        frames: int | None = typer.Option(None, min=1, help="Measure at most this many frames."),
+        hdf5: bool = typer.Option(True, help="Also write results.h5."),
+    ) -> None:
+        """Measure a long recording in chunks over processes or a Dask cluster; resumable."""
+        from rtcorr.app.batch import run_batch
+
+        raise typer.Exit(
+            run_batch(
+                source,
+                config=config,
+                out=out,
+                workers=workers,
+                scheduler=scheduler,
+                chunk=chunk,
+                frames=frames,
+                hdf5=hdf5,
+            )
+        )
+
+    @app.command()
+    def audio(
+        source: str = typer.Argument(..., help="A high-speed recording."),
+        point: list[str] = typer.Option(
+            ..., "--point", "-p", help="X,Y of a subset (repeatable: averaged)."
+        ),
+        out: Path = typer.Option(..., "--out", "-o", help="The WAV file to write."),
+        subset: int = typer.Option(32, help="Subset size N, px."),
+        upsample: int = typer.Option(100, min=1, help="Upsampling κ."),
+        direction: str = typer.Option("auto", help="auto (largest motion), x or y."),
+        highpass: float = typer.Option(20.0, help="High-pass cut-off, Hz (0: none)."),
+        resample: int | None = typer.Option(None, help="Also write at 44100 or 48000 Hz."),
+        frames: int | None = typer.Option(None, min=2, help="Use at most this many frames."),
+    ) -> None:
+        """Recover sound from a vibrating surface (thesis 7.1): displacement into a WAV."""
+        from rtcorr.app.audio import run_audio
+
+        raise typer.Exit(
+            run_audio(
+                source,
+                points=[_xy(text, "--point") for text in point],
+                subset=subset,
+                upsample=upsample,
+                direction=direction,
+                highpass=highpass,
+                out=out,
+                resample=resample,
+                frames=frames,
+            )
+        )
+
+    @app.command()
+    def modal(
+        source: str = typer.Argument(..., help="A recording of a vibrating structure."),
+        point: list[str] = typer.Option([], "--point", "-p", help="X,Y of a point (repeatable)."),
+        line: str | None = typer.Option(None, help="X0,Y0,X1,Y1: points evenly on a line."),
+        count: int = typer.Option(10, min=2, help="Points on the line."),
+        out: Path = typer.Option(Path("modes"), "--out", "-o", help="Output folder."),
+        subset: int = typer.Option(32, help="Subset size N, px."),
+        upsample: int = typer.Option(100, min=1, help="Upsampling κ."),
+        fmax: float | None = typer.Option(None, help="Highest frequency of interest, Hz."),
+        axis: str = typer.Option("v", help="Displacement component: v, u or auto."),
+        frames: int | None = typer.Option(None, min=2, help="Use at most this many frames."),
+    ) -> None:
+        """Natural frequencies and operational mode shapes from video (thesis 7.2)."""
+        from rtcorr.app.modal import run_modal
+
+        coordinates = None
+        if line is not None:
+            parts = line.split(",")
+            if len(parts) != 4:
+                typer.echo(f"--line takes X0,Y0,X1,Y1, got {line!r}", err=True)
+                raise typer.Exit(2)
+            x0, y0 = _xy(",".join(parts[:2]), "--line")
+            x1, y1 = _xy(",".join(parts[2:]), "--line")
+            coordinates = (x0, y0, x1, y1)
+        raise typer.Exit(
+            run_modal(
+                source,
+                points=[_xy(text, "--point") for text in point] or None,
+                line=coordinates,
+                count=count,
+                subset=subset,
+                upsample=upsample,
+                fmax=fmax,
+                axis=axis,
+                out=out,
+                frames=frames,
+            )
+        )
+
     @app.command()
     def version() -> None:
         """Print the version of rtcorr."""
