@@ -25,7 +25,7 @@ from typing import IO, Any, cast
 
 import numpy as np
 
-from rtcorr.app.report import Progress
+from rtcorr.app.report import Progress, pyplot
 from rtcorr.core.errors import DegenerateSubsetWarning, InvalidInputError, RtcorrError
 from rtcorr.core.gauges import Point
 from rtcorr.core.signals import (
@@ -150,7 +150,6 @@ def _write_wav(path: Path, sound: np.ndarray, rate: int, subtype: str) -> None:
 
 
 def _plots(sound: np.ndarray, rate: float, stem: Path, peaks: np.ndarray) -> tuple[Path, Path]:
-    from rtcorr.app.stretch import pyplot
 
     plt = pyplot()
     spectrogram_path = stem.with_name(stem.name + "_spectrogram.png")

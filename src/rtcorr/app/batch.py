@@ -55,8 +55,6 @@ from numpy.typing import NDArray
 
 from rtcorr._version import __version__
 from rtcorr.core.errors import DegenerateSubsetWarning, InvalidInputError, RtcorrError
-from rtcorr.core.gauges import Scale
-from rtcorr.core.tracking import Tracker
 from rtcorr.io.config import MeasurementConfig, _from_dict, load_config
 from rtcorr.io.recorders import (
     META_FILE,
@@ -164,24 +162,11 @@ def _open(job: _Job) -> tuple[FrameSequence, NDArray[Any]]:
     return _OPENED[key]
 
 
-def _tracker(config: MeasurementConfig, reference: NDArray[Any]) -> Tracker:
-    return Tracker(
-        reference,
-        config.points,
-        config.extensometers,
-        subset=config.subset,
-        upsample=config.upsample,
-        mode=config.mode,
-        reference_point=config.reference_point,
-        scale=None if config.px_per_mm is None else Scale(config.px_per_mm),
-    )
-
-
 def _measure_chunk(job: _Job, start: int, stop: int, keep_from: int) -> _Rows:
     """Measure positions ``start..stop-1`` with a fresh tracker; return those from `keep_from`."""
     sequence, reference = _open(job)
     config = _from_dict(job.config)
-    tracker = _tracker(config, reference)
+    tracker = config.tracker(reference)
     width = len(tracker.columns) - 2
     count = stop - start
     frames = np.zeros(count, dtype=np.int64)
@@ -728,7 +713,7 @@ def _measure(
             f"({reference.error})"
         )
     shape = (int(reference.image.shape[0]), int(reference.image.shape[1]))
-    columns = _tracker(settings, reference.image).columns  # checks the points first
+    columns = settings.tracker(reference.image).columns  # checks the points first
     meta = _meta(settings, sequence, columns, chunk)
     total = len(sequence) if frames is None else min(frames, len(sequence))
     job = _Job(source=name, view=view, config=settings.as_dict(), shape=shape)

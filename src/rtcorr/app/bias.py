@@ -16,7 +16,8 @@ from typing import IO, Any
 
 import numpy as np
 
-from rtcorr.app.stretch import pyplot, write_rows
+from rtcorr.app.report import pyplot
+from rtcorr.app.stretch import write_rows
 from rtcorr.core.errors import InvalidInputError, RtcorrError
 from rtcorr.core.stretching import MAX_FRAMES, BiasReport, bias_study
 from rtcorr.io.sources import open_source

@@ -31,6 +31,7 @@ from typing import IO, Any
 import numpy as np
 from numpy.typing import NDArray
 
+from rtcorr.app.report import pyplot
 from rtcorr.core.errors import RtcorrError
 from rtcorr.core.gauges import Point
 from rtcorr.core.modal import Mode, default_nperseg, displacement_psd, fdd, pick_modes
@@ -50,15 +51,9 @@ class ModalInputError(RtcorrError):
 
 def _pyplot() -> Any:
     try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
+        return pyplot()
     except ImportError as error:  # pragma: no cover - depends on the environment
-        raise ModalInputError(
-            "the plots need matplotlib: install the 'plot' extra, pip install 'rtcorr[plot]'"
-        ) from error
-    return plt
+        raise ModalInputError(str(error)) from error
 
 
 def line_points(line: Sequence[float], count: int) -> list[Point]:

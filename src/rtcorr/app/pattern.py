@@ -19,6 +19,7 @@ from typing import IO, Any
 
 import numpy as np
 
+from rtcorr.app.report import pyplot
 from rtcorr.core.errors import RtcorrError
 from rtcorr.core.pattern import (
     SubsetQuality,
@@ -133,14 +134,9 @@ def plot_pattern(
         `path`.
     """
     try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
+        plt = pyplot()
     except ImportError as error:  # pragma: no cover - depends on the environment
-        raise RtcorrError(
-            "the plot needs matplotlib: install the 'plot' extra, pip install 'rtcorr[plot]'"
-        ) from error
+        raise RtcorrError(str(error)) from error
 
     count = len(qualities)
     figure, axes = plt.subplots(count, 5, figsize=(22, 4.2 * count), squeeze=False)

@@ -14,7 +14,25 @@ from rtcorr.app.session import SessionSummary
 from rtcorr.core.tracking import Sample
 from rtcorr.io.recorders import Results
 
-__all__ = ["Progress", "plot_results", "summary_lines"]
+__all__ = ["Progress", "plot_results", "pyplot", "summary_lines"]
+
+
+def pyplot() -> Any:
+    """Return matplotlib's pyplot on the Agg backend, or say which extra to install.
+
+    Every plot of the app layer comes through here, so matplotlib is imported only when
+    a plot is drawn.
+    """
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError as error:  # pragma: no cover - depends on the environment
+        raise ImportError(
+            "the plot needs matplotlib: install the 'plot' extra, pip install 'rtcorr[plot]'"
+        ) from error
+    return plt
 
 
 def _values(sample: Sample, limit: int = 4) -> str:
@@ -137,15 +155,7 @@ def plot_results(results: Results, path: str | Path) -> Path:
     Path
         The file written.
     """
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError as error:  # pragma: no cover - depends on the environment
-        raise ImportError(
-            "the plot needs matplotlib: install the 'plot' extra, pip install 'rtcorr[plot]'"
-        ) from error
+    plt = pyplot()
     time_s = results.time
     x: Any = time_s if np.isfinite(time_s).any() else results.frame
     xlabel = "time (s)" if x is time_s else "frame"

@@ -20,11 +20,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from rtcorr._version import __version__
 from rtcorr.core.errors import DegenerateSubsetWarning, InvalidInputError
-from rtcorr.core.gauges import Scale
 from rtcorr.core.tracking import Sample, Tracker
 from rtcorr.io.config import MeasurementConfig
 from rtcorr.io.recorders import ResultsRecorder
@@ -152,19 +149,6 @@ class Session:
             return iter(realtime(self.source))
         return iter(self.source)
 
-    def _tracker(self, reference: np.ndarray) -> Tracker:
-        config = self.config
-        return Tracker(
-            reference,
-            config.points,
-            config.extensometers,
-            subset=config.subset,
-            upsample=config.upsample,
-            mode=config.mode,
-            reference_point=config.reference_point,
-            scale=None if config.px_per_mm is None else Scale(config.px_per_mm),
-        )
-
     def _meta(self, tracker: Tracker) -> dict[str, Any]:
         return {
             "config": self.config.as_dict(),
@@ -205,7 +189,7 @@ class Session:
         """
         frames = self._frames()
         reference = self._first_readable(frames)
-        tracker = self._tracker(reference.image)  # raises for bad points, before writing
+        tracker = self.config.tracker(reference.image)  # raises for bad points, before writing
         limits = self.limits
         started = time.monotonic()
         first_time = reference.time

@@ -16,6 +16,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import IO, Any
 
+from rtcorr.app.report import pyplot
 from rtcorr.core.errors import RtcorrError
 from rtcorr.core.stretching import StretchReport, virtual_stretching
 from rtcorr.io.sources import open_source
@@ -29,20 +30,6 @@ INTERPOLATION_NOTE = (
     "(speckles of 2 px, 1-5 % strain) its error is 0.005 grey levels RMS (2e-5 of the "
     "8-bit range) and < 0.002 px in the measured displacement"
 )
-
-
-def pyplot() -> Any:
-    """Return matplotlib's pyplot on the Agg backend, or say which extra to install."""
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError as error:  # pragma: no cover - depends on the environment
-        raise ImportError(
-            "the plot needs matplotlib: install the 'plot' extra, pip install 'rtcorr[plot]'"
-        ) from error
-    return plt
 
 
 def write_rows(

@@ -47,7 +47,8 @@ from pathlib import Path
 from typing import Any, Literal
 
 from rtcorr.core.errors import InvalidInputError
-from rtcorr.core.gauges import Extensometer, Point
+from rtcorr.core.gauges import Extensometer, Point, Scale
+from rtcorr.core.tracking import Tracker
 
 __all__ = [
     "ConfigError",
@@ -238,6 +239,30 @@ class MeasurementConfig:
         data["points"] = [{"name": p.name, "x": p.x, "y": p.y} for p in self.points]
         data["extensometers"] = [{"name": e.name, "a": e.a, "b": e.b} for e in self.extensometers]
         return data
+
+    def tracker(self, reference: Any) -> Tracker:
+        """Return a :class:`~rtcorr.core.tracking.Tracker` with these settings.
+
+        Parameters
+        ----------
+        reference : array_like, shape (rows, cols)
+            The reference frame.
+
+        Returns
+        -------
+        Tracker
+            Tracking the configuration's points and extensometers.
+        """
+        return Tracker(
+            reference,
+            self.points,
+            self.extensometers,
+            subset=self.subset,
+            upsample=self.upsample,
+            mode=self.mode,
+            reference_point=self.reference_point,
+            scale=None if self.px_per_mm is None else Scale(self.px_per_mm),
+        )
 
     def to_toml(self) -> str:
         """Return the configuration as the text of a TOML file that loads back equal.
