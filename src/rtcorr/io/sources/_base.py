@@ -419,6 +419,21 @@ class FrameSource(ABC):
         result: dict[str, Any] = jsonable(base)
         return result
 
+    def status(self) -> dict[str, Any]:
+        """Live state of the device, JSON-serialisable; empty for files and streams.
+
+        Camera sources return what their driver reports now, with these keys where known:
+        ``driver``, ``model``, ``serial``, ``exposure_us``, ``gain_db``, ``frame_rate``,
+        ``pixel_format``, ``temperature_c`` (the chip temperature, thesis 6.1) and
+        ``connected``. The web app shows it; the session samples ``temperature_c``.
+        """
+        return {}
+
+    @property
+    def dropped_frames(self) -> int:
+        """Frames the device delivered but the source had to drop (0 for files)."""
+        return 0
+
     def __repr__(self) -> str:
         state = "closed " if self._closed else ""
         return f"<{state}{type(self).__name__} {self.description}>"
