@@ -41,6 +41,19 @@ CONFIG = MeasurementConfig(
 )
 
 
+STEP = 1 / CONFIG.upsample
+
+
+def _step(column: str) -> float:
+    """How far batch and session may differ: a step per point, so two for a gauge."""
+    if column in ("frame", "time_s"):
+        return 0.0
+    if column.startswith("e_"):
+        length = CONFIG.points[1].x - CONFIG.points[0].x
+        return 2 * STEP / length if column.endswith("_strain") else 2 * STEP
+    return STEP
+
+
 def _csv(folder: Path) -> bytes:
     return (folder / "results.csv").read_bytes()
 
@@ -72,9 +85,12 @@ def test_same_values_as_session(mraw, tmp_path):
         # The first frame of each chunk starts cold: same fixed point, to the tracker's
         # convergence (outputs on the 1/κ grid may differ by one step).
         np.testing.assert_allclose(
-            batch[name], session[name], rtol=0, atol=1e-9 if name in ("frame", "time_s") else 2e-2
+            batch[name],
+            session[name],
+            rtol=0,
+            atol=_step(name) + 1e-9,
         )
-    assert np.nanmax(np.abs(batch["a_u"] - session["a_u"])) <= 2e-2
+    assert np.nanmax(np.abs(batch["a_u"] - session["a_u"])) <= STEP + 1e-9
 
 
 def test_resume_equals_uninterrupted(mraw, tmp_path):

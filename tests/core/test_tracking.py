@@ -221,3 +221,102 @@ def test_a_lost_point_does_not_slow_or_spoil_the_others() -> None:
         np.testing.assert_allclose(measured, truth, atol=0.003)
         if index >= 3:
             assert np.isnan(sample.u[0])
+
+
+# -- update_many: the batch engine's path ----------------------------------------------
+
+
+def _pair(**options):
+    specimen = Specimen(
+        SHAPE,
+        seed=21,
+        motions=[
+            Harmonic(amplitude_u=2.0, amplitude_v=1.0, frequency=3.0),
+            UniformStrain(exx_rate=0.05),
+        ],
+    )
+    points = [*GRID[:3], GRID[9]]
+    gauges = [Extensometer("e", "p0", "p9"), Extensometer("f", "p1", "p2")]
+    make = lambda: Tracker(specimen.reference(), points, gauges, upsample=200, **options)  # noqa: E731
+    return specimen, make(), make()
+
+
+@pytest.mark.parametrize(
+    "options",
+    [{}, {"reference_point": "p1", "scale": 2.5}, {"mode": "large"}],
+    ids=["small", "reference point and mm", "large"],
+)
+def test_update_many_gives_what_update_gives(options) -> None:
+    specimen, one, many = _pair(**options)
+    frames = [specimen.frame(k) for k in range(24)]
+    singles = [one.update(f, index=k, time=k / 100) for k, f in enumerate(frames)]
+    # Two blocks, then single frames again: the state carries over.
+    block = many.update_many(frames[:10], indices=range(10), times=[k / 100 for k in range(10)])
+    block = block.join(many.update_many(frames[10:20], times=[k / 100 for k in range(10, 20)]))
+    tail = [many.update(f, index=k, time=k / 100) for k, f in enumerate(frames[20:], 20)]
+    assert block.frame.tolist() == list(range(20))
+    np.testing.assert_allclose(block.time, np.arange(20) / 100)
+    unit = 1.0 / options.get("scale", 1.0)
+    # Batch frames start from the points' positions, single ones from the frame before:
+    # the same fixed point, to a step of the 1/κ grid (zero in the large mode, which
+    # goes frame by frame in both).
+    step = 0.0 if options.get("mode") == "large" else 1 / 200 * unit + 1e-12
+    for name in ("u", "v", "x", "y"):
+        per_frame = np.array([getattr(s, name) for s in singles[:20]])
+        scale = unit if name in "uv" else 1.0
+        np.testing.assert_allclose(
+            getattr(block, name), per_frame, rtol=0, atol=step / unit * scale
+        )
+    for name in ("dx", "dy", "extension"):
+        per_frame = np.array([getattr(s, name) for s in singles[:20]])
+        np.testing.assert_allclose(getattr(block, name), per_frame, rtol=0, atol=2 * step)
+    for s, t in zip(singles[20:], tail, strict=True):
+        np.testing.assert_allclose(t.u, s.u, rtol=0, atol=step)
+    # Row by row, the block is the samples as results.csv has them.
+    for k in (0, 7, 19):
+        row = block[k].as_row()
+        assert list(row) == one.columns
+        np.testing.assert_array_equal(block.values()[k], np.array(list(row.values())[2:]))
+    assert block[3].unit == singles[3].unit
+
+
+def test_update_many_finds_what_only_the_frame_before_can_find() -> None:
+    # 0.6 px per frame with N = 32: by frame 39 a point is 23 px off its subset, beyond
+    # the reach of a search from where it started; update() follows it frame by frame,
+    # and so does update_many from the first frame it would lose.
+    specimen = Specimen(
+        (120, 160), seed=3, motions=[Translation(velocity_u=60.0, velocity_v=-37.5)]
+    )
+    points = [Point("a", 50, 60), Point("b", 110, 60)]
+    frames = [specimen.frame(k) for k in range(40)]
+    one = Tracker(frames[0], points, subset=32, upsample=50)
+    many = Tracker(frames[0], points, subset=32, upsample=50)
+    singles = [one.update(f) for f in frames]
+    block = many.update_many(frames)
+    assert not np.isnan(block.u).any()
+    np.testing.assert_allclose(block.u, [s.u for s in singles], rtol=0, atol=1 / 50 + 1e-12)
+    np.testing.assert_allclose(block.u[:, 0], 0.6 * np.arange(40), atol=0.03)
+
+
+def test_update_many_warns_of_points_lost_in_the_block() -> None:
+    specimen = Specimen(SHAPE, seed=7)
+    reference = specimen.reference()
+    tracker = Tracker(reference, [GRID[0], GRID[3]])
+    blank = reference.copy()
+    blank[:, :150] = 128
+    with pytest.warns(DegenerateSubsetWarning, match=r"frame 2: lost p0 \(quality") as caught:
+        block = tracker.update_many([reference, reference, blank, blank, reference])
+    assert len(caught) == 1  # lost once, not once per frame
+    assert np.isnan(block.u[2:4, 0]).all()
+    np.testing.assert_allclose(block.u[[0, 1, 4], 0], 0.0, atol=1e-9)
+    np.testing.assert_allclose(block.u[:, 1], 0.0, atol=1e-9)
+
+
+def test_update_many_refuses_bad_blocks() -> None:
+    specimen = Specimen(SHAPE, seed=7)
+    tracker = Tracker(specimen.reference(), GRID[:2])
+    with pytest.raises(InvalidInputError, match="2 indices for 1 frames"):
+        tracker.update_many([specimen.reference()], indices=[0, 1])
+    with pytest.raises(InvalidInputError, match="same size"):
+        tracker.update_many([specimen.reference()[:-1]])
+    assert len(tracker.update_many([])) == 0

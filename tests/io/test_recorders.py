@@ -484,3 +484,67 @@ def test_saving_frames_without_tifffile_names_the_extra(
     with pytest.raises(ImportError, match=r"pip install 'rtcorr\[io\]'"):
         ResultsRecorder(tmp_path / "out", COLUMNS, {}, save_frames=True)
     assert not (tmp_path / "out").exists()
+
+
+def test_put_many_writes_what_put_writes(tmp_path: Path) -> None:
+    rng = np.random.default_rng(5)
+    values = rng.normal(size=(30, len(COLUMNS) - 2)) * 10.0 ** rng.integers(-8, 9, size=(30, 1))
+    values[4, 3] = math.nan
+    values[5, 0] = -0.0
+    frames, times = np.arange(30), np.linspace(0, 0.29, 30)
+    times[7] = math.nan
+    with ResultsRecorder(tmp_path / "one", COLUMNS, {}) as one:
+        for k in range(30):
+            one.put(
+                {"frame": int(frames[k]), "time_s": times[k]}
+                | dict(zip(COLUMNS[2:], values[k], strict=True))
+            )
+    with ResultsRecorder(tmp_path / "many", COLUMNS, {}) as many:
+        many.put_many(frames[:10], times[:10], values[:10])
+        many.put_many(frames[10:], times[10:], values[10:])
+        many.put_many(frames[:0], times[:0], values[:0])
+        assert many.rows == 30
+    assert (one.folder / "results.csv").read_bytes() == (many.folder / "results.csv").read_bytes()
+
+
+def test_put_many_refuses_what_does_not_fit(tmp_path: Path) -> None:
+    with ResultsRecorder(tmp_path / "out", COLUMNS, {}) as recorder:
+        with pytest.raises(InvalidInputError, match=r"values of shape \(M, 10\)"):
+            recorder.put_many([0], [0.0], np.zeros((1, 9)))
+        with pytest.raises(InvalidInputError, match="integers ≥ 0"):
+            recorder.put_many([-1], [0.0], np.zeros((1, 10)))
+        with pytest.raises(InvalidInputError, match="integers ≥ 0"):
+            recorder.put_many([0.5], [0.0], np.zeros((1, 10)))
+        assert recorder.rows == 0
+    recorder.close()
+    with pytest.raises(RtcorrError, match="closed"):
+        recorder.put_many([0], [0.0], np.zeros((1, 10)))
+
+
+def test_append_goes_on_after_a_crash(tmp_path: Path) -> None:
+    with ResultsRecorder(tmp_path / "out", COLUMNS, {"source": "first"}) as recorder:
+        for k in range(5):
+            recorder.put(row(k))
+    # A crash cut the last line short, and a power cut left zero bytes after it.
+    with open(recorder.folder / "results.csv", "ab") as file:
+        file.write(b"5,0.1,2\0\0")
+    with ResultsRecorder(recorder.folder, COLUMNS, {"source": "again"}, append=True) as again:
+        assert again.folder == recorder.folder
+        assert again.rows == 5
+        for k in range(5, 8):
+            again.put(row(k))
+    results = read_results(recorder.folder)
+    assert results.frame.tolist() == list(range(8))
+    assert results.truncated is False
+    assert results.meta["source"] == "again"
+    assert results.meta["frames"] == 8
+    assert results.meta["status"] == "complete"
+
+
+def test_append_refuses_other_columns_or_no_results(tmp_path: Path) -> None:
+    with ResultsRecorder(tmp_path / "out", COLUMNS, {}) as recorder:
+        recorder.put(row(0))
+    with pytest.raises(InvalidInputError, match="its columns"):
+        ResultsRecorder(recorder.folder, COLUMNS[:-1], {}, append=True)
+    with pytest.raises(InvalidInputError, match="cannot append"):
+        ResultsRecorder(tmp_path / "elsewhere", COLUMNS, {}, append=True)

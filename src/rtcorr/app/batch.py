@@ -43,7 +43,6 @@ import signal
 import sys
 import time
 import warnings
-import weakref
 from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -61,8 +60,6 @@ from rtcorr.io.recorders import (
     RESULTS_FILE,
     ResultsRecorder,
     _now,
-    _Syncer,
-    _write_json,
     read_results,
 )
 from rtcorr.io.sources import FrameSequence, open_source
@@ -74,6 +71,8 @@ log = logging.getLogger("rtcorr.batch")
 
 #: Frames per chunk by default: fixed boundaries, so results do not depend on workers.
 CHUNK = 256
+#: Bytes of frames held for one Tracker.update_many call: 256 frames of 256 × 256 px.
+_BLOCK_BYTES = 16 * 2**20
 HDF5_FILE = "results.h5"
 
 
@@ -173,6 +172,21 @@ def _measure_chunk(job: _Job, start: int, stop: int, keep_from: int) -> _Rows:
     times = np.full(count, np.nan)
     values = np.full((count, width), np.nan)
     messages: list[str] = []
+    # Frames are measured in blocks (Tracker.update_many), as many as fit in the memory
+    # budget; a frame that cannot be read leaves its row NaN.
+    block = max(1, min(count, _BLOCK_BYTES // max(1, reference.nbytes)))
+    rows: list[int] = []
+    images: list[NDArray[Any]] = []
+
+    def measure() -> None:
+        if rows:
+            measured = tracker.update_many(
+                images, indices=frames[rows].tolist(), times=times[rows].tolist()
+            )
+            values[rows] = measured.values()
+            rows.clear()
+            images.clear()
+
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", DegenerateSubsetWarning)
         for k, position in enumerate(range(start, stop)):
@@ -184,16 +198,11 @@ def _measure_chunk(job: _Job, start: int, stop: int, keep_from: int) -> _Rows:
             if image is None:
                 messages.append(f"frame {frame.index}: {problem or 'unreadable'}; its row is NaN")
                 continue
-            sample = tracker.update(image, index=frame.index, time=frame.time)
-            row = values[k]
-            points = len(sample.points)
-            row[0 : 3 * points : 3] = sample.u
-            row[1 : 3 * points : 3] = sample.v
-            row[2 : 3 * points : 3] = sample.quality
-            row[3 * points + 0 :: 4] = sample.dx
-            row[3 * points + 1 :: 4] = sample.dy
-            row[3 * points + 2 :: 4] = sample.extension
-            row[3 * points + 3 :: 4] = sample.strain
+            rows.append(k)
+            images.append(image)
+            if len(rows) >= block:
+                measure()
+        measure()
     messages += [str(warning.message) for warning in caught]
     keep = keep_from - start
     return _Rows(keep_from, frames[keep:], times[keep:], values[keep:], messages)
@@ -313,100 +322,6 @@ def _dask_results(
 
 
 # -- writers ----------------------------------------------------------------------------
-
-
-def _line(frame: int, time_s: float, values: NDArray[np.float64]) -> str:
-    """Format a CSV line as :class:`ResultsRecorder` writes it (``repr`` of each double)."""
-    return ",".join([str(frame), repr(float(time_s)), *map(repr, values.tolist())]) + "\n"
-
-
-class _Appender:
-    """Append rows to an existing ``results.csv`` with the recorder's durability policy.
-
-    Each block of rows is written with one ``write`` and flushed at once; a background
-    thread fsyncs the file every second while something new was written, and
-    :meth:`close` does so once more and records the end in ``meta.json``.
-    """
-
-    def __init__(self, folder: Path, meta: dict[str, Any], rows: int) -> None:
-        self.folder = folder
-        self.rows = rows
-        self._meta = meta
-        self._file = open(folder / RESULTS_FILE, "a", encoding="utf-8", newline="\n")  # noqa: SIM115
-        self._syncer = _Syncer(self._file, None, 1.0)
-        self._finalizer = weakref.finalize(self, self._syncer.stop)
-        self._closed = False
-        _write_json(folder / META_FILE, meta)
-
-    def write(self, text: str, rows: int) -> None:
-        if self._syncer.error is not None:
-            raise RtcorrError(
-                f"the results in {self.folder} could not be made durable: {self._syncer.error}"
-            ) from self._syncer.error
-        self._file.write(text)
-        self._file.flush()
-        self.rows += rows
-        self._syncer.written(None)
-
-    def close(self, status: str = "complete", *, error: str | None = None) -> None:
-        if self._closed:
-            return
-        self._closed = True
-        self._finalizer.detach()
-        self._syncer.stop()
-        try:
-            self._file.flush()
-            self._syncer.sync()
-        finally:
-            self._file.close()
-        self._meta.update(finished=_now(), frames=self.rows, status=status)
-        if error is not None:
-            self._meta["error"] = str(error)
-        _write_json(self.folder / META_FILE, self._meta)
-
-
-class _FreshWriter:
-    """The rows of a new folder, through :class:`ResultsRecorder`."""
-
-    def __init__(self, recorder: ResultsRecorder) -> None:
-        self.recorder = recorder
-        self.folder = recorder.folder
-        self.columns = recorder.columns
-
-    @property
-    def rows(self) -> int:
-        return self.recorder.rows
-
-    def write_rows(self, rows: _Rows) -> None:
-        columns = self.columns
-        for k in range(len(rows.frames)):
-            row = dict(zip(columns[2:], rows.values[k].tolist(), strict=True))
-            row["frame"] = int(rows.frames[k])
-            row["time_s"] = float(rows.times[k])
-            self.recorder.put(row)
-
-    def close(self, status: str = "complete", *, error: str | None = None) -> None:
-        self.recorder.close(status, error=error)
-
-
-class _AppendWriter:
-    def __init__(self, appender: _Appender) -> None:
-        self.appender = appender
-        self.folder = appender.folder
-
-    @property
-    def rows(self) -> int:
-        return self.appender.rows
-
-    def write_rows(self, rows: _Rows) -> None:
-        text = "".join(
-            _line(int(f), float(t), v)
-            for f, t, v in zip(rows.frames, rows.times, rows.values, strict=True)
-        )
-        self.appender.write(text, len(rows.frames))
-
-    def close(self, status: str = "complete", *, error: str | None = None) -> None:
-        self.appender.close(status, error=error)
 
 
 class _Hdf5:
@@ -606,15 +521,6 @@ def _resume(
             f"cannot resume {folder}: its last row is frame {int(results.frame[-1])}, "
             f"not the source's frame at position {rows - 1}; is it the same source?"
         )
-    # Drop a last line cut short (and the zero bytes of a power cut) before appending.
-    path = folder / RESULTS_FILE
-    data = path.read_bytes()
-    end = data.rstrip(b"\0").rfind(b"\n") + 1
-    if end != len(data):
-        with open(path, "r+b") as file:
-            file.truncate(end)
-            file.flush()
-            os.fsync(file.fileno())
     document = dict(old)
     document["status"] = "running"
     document.pop("finished", None)
@@ -719,10 +625,11 @@ def _measure(
     job = _Job(source=name, view=view, config=settings.as_dict(), shape=shape)
 
     existing = out / RESULTS_FILE
-    writer: Any
     if existing.exists():
         first, document, results = _resume(out, meta, sequence)
-        writer = _AppendWriter(_Appender(out, document, first))
+        # The recorder drops a last line cut short by the crash before appending.
+        writer = ResultsRecorder(out, columns, document, append=True)
+        first = writer.rows
     else:
         if out.exists() and (not out.is_dir() or any(out.iterdir())):
             raise InvalidInputError(
@@ -732,7 +639,7 @@ def _measure(
         if out.exists():
             out.rmdir()  # empty: the recorder creates it again, under this very name
         first, results = 0, None
-        writer = _FreshWriter(ResultsRecorder(out, columns, meta))
+        writer = ResultsRecorder(out, columns, meta)
     summary = BatchSummary(folder=writer.folder, resumed_from=first)
     started = time.monotonic()
     table = None
@@ -757,7 +664,7 @@ def _measure(
             for message in rows.messages:
                 log.warning("%s", message)
             summary.messages += rows.messages
-            writer.write_rows(rows)
+            writer.put_many(rows.frames, rows.times, rows.values)
             if table is not None:
                 table.append_rows(rows)
             summary.measured += len(rows.frames)

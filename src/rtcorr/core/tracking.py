@@ -56,7 +56,7 @@ cancels in them.
 from __future__ import annotations
 
 import warnings
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -77,7 +77,7 @@ from rtcorr.core.registration import (
     _windowed_spectra,
 )
 
-__all__ = ["Mode", "Sample", "Tracker"]
+__all__ = ["Mode", "Sample", "SampleBlock", "Tracker"]
 
 
 def _contraction(subset: int) -> float:
@@ -114,6 +114,21 @@ class _Measured:
     window: Float  # (K, 2) window shift of the last pass, beyond the reference's
     spectra: NDArray[Any]  # (K, N, N//2 + 1) spectra of the last pass
     energy: NDArray[np.floating[Any]]  # (K,)
+
+
+@dataclass(frozen=True)
+class _Passes:
+    """Where the re-centring passes of a set of subsets stand."""
+
+    estimate: Float  # (R, 2) displacements from the references
+    offset: NDArray[np.intp]  # (R, 2) whole-pixel offsets of the subsets cut
+    stack: NDArray[Any]  # (R, N, N) the subsets cut
+    inside: NDArray[np.bool_]  # (R,) which fit in the frame
+    fraction: Float  # (R, 2) window shifts of the last pass
+    spectra: NDArray[Any]  # (R, N, N//2 + 1) of the last pass
+    energy: NDArray[np.floating[Any]]  # (R,)
+    peak: Float  # (R,) correlation at the maxima
+    passes: int = 0
 
 
 @dataclass(frozen=True)
@@ -182,6 +197,106 @@ class Sample:
             row[f"{name}_extension"] = float(self.extension[e])
             row[f"{name}_strain"] = float(self.strain[e])
         return row
+
+
+@dataclass(frozen=True)
+class SampleBlock:
+    """The measurements of several frames as arrays, one row per frame.
+
+    What :meth:`Tracker.update_many` returns: the fields of :class:`Sample`, stacked.
+
+    Attributes
+    ----------
+    frame : ndarray of int, shape (M,)
+        Frame indices.
+    time : ndarray, shape (M,)
+        Time stamps in s (NaN where none was given).
+    points : tuple of str
+        Point names, in the order of the columns below.
+    u, v, quality, x, y : ndarray, shape (M, K)
+        As in :class:`Sample`, one row per frame.
+    extensometers : tuple of str
+        Extensometer names.
+    dx, dy, extension, strain : ndarray, shape (M, E)
+        As in :class:`Sample`, one row per frame.
+    unit : {"px", "mm"}
+        Unit of the lengths.
+    """
+
+    frame: NDArray[np.int64]
+    time: Float
+    points: tuple[str, ...]
+    u: Float
+    v: Float
+    quality: Float
+    x: Float
+    y: Float
+    extensometers: tuple[str, ...]
+    dx: Float
+    dy: Float
+    extension: Float
+    strain: Float
+    unit: str = "px"
+
+    def __len__(self) -> int:
+        return int(self.frame.shape[0])
+
+    def __getitem__(self, row: int) -> Sample:
+        """Return the :class:`Sample` of one frame of the block."""
+        return Sample(
+            frame=int(self.frame[row]),
+            time=float(self.time[row]),
+            points=self.points,
+            u=self.u[row],
+            v=self.v[row],
+            quality=self.quality[row],
+            x=self.x[row],
+            y=self.y[row],
+            extensometers=self.extensometers,
+            dx=self.dx[row],
+            dy=self.dy[row],
+            extension=self.extension[row],
+            strain=self.strain[row],
+            unit=self.unit,
+        )
+
+    def join(self, later: SampleBlock) -> SampleBlock:
+        """Return this block followed by `later`, a block of the same points."""
+
+        def both(name: str) -> Any:
+            return np.concatenate([getattr(self, name), getattr(later, name)])
+
+        return SampleBlock(
+            frame=both("frame"),
+            time=both("time"),
+            points=self.points,
+            u=both("u"),
+            v=both("v"),
+            quality=both("quality"),
+            x=both("x"),
+            y=both("y"),
+            extensometers=self.extensometers,
+            dx=both("dx"),
+            dy=both("dy"),
+            extension=both("extension"),
+            strain=both("strain"),
+            unit=self.unit,
+        )
+
+    def values(self) -> Float:
+        """Return the columns of ``results.csv`` after ``frame`` and ``time_s``, (M, C - 2).
+
+        In the order of :attr:`Tracker.columns`: ``P_u, P_v, P_quality`` for each point,
+        then ``E_dx, E_dy, E_extension, E_strain`` for each extensometer.
+        """
+        frames, points, gauges = len(self), len(self.points), len(self.extensometers)
+        table = np.empty((frames, 3 * points + 4 * gauges))
+        per_point = table[:, : 3 * points].reshape(frames, points, 3)
+        per_point[:, :, 0], per_point[:, :, 1], per_point[:, :, 2] = self.u, self.v, self.quality
+        per_gauge = table[:, 3 * points :].reshape(frames, gauges, 4)
+        per_gauge[:, :, 0], per_gauge[:, :, 1] = self.dx, self.dy
+        per_gauge[:, :, 2], per_gauge[:, :, 3] = self.extension, self.strain
+        return table
 
 
 class Tracker:
@@ -414,6 +529,196 @@ class Tracker:
         self._count += 1
         return sample
 
+    def update_many(
+        self,
+        frames: Sequence[Any],
+        *,
+        indices: Sequence[int] | None = None,
+        times: Sequence[float] | None = None,
+    ) -> SampleBlock:
+        """Measure consecutive frames together: the batch engine's path.
+
+        In the small mode every frame is measured from the points' fixed positions, all
+        subsets of all frames going through each pass together, so the per-call cost of
+        NumPy is paid once per block instead of once per frame; the results are those of
+        :meth:`update` on the same frames to within the 1/κ step (both settle on the same
+        fixed point). In the large mode each frame starts from the last, and the frames
+        go through :meth:`update` one by one.
+
+        Parameters
+        ----------
+        frames : sequence of array_like, each (rows, cols)
+            The frames, in order, same shape as the reference. They are held until the
+            call returns: pass blocks of a size that fits in memory.
+        indices : sequence of int, optional
+            Their frame indices; by default they are counted on from the frames measured.
+        times : sequence of float, optional
+            Their time stamps in s.
+
+        Returns
+        -------
+        SampleBlock
+            One row per frame.
+        """
+        count = len(frames)
+        if indices is not None and len(indices) != count:
+            raise InvalidInputError(f"{len(indices)} indices for {count} frames")
+        if times is not None and len(times) != count:
+            raise InvalidInputError(f"{len(times)} times for {count} frames")
+        index = np.arange(self._count, self._count + count) if indices is None else indices
+        frame_index = np.asarray(index, dtype=np.int64).reshape(count)
+        frame_time = np.full(count, np.nan) if times is None else np.asarray(times, dtype=float)
+        if self.mode == "large" or count == 0:
+            samples = [
+                self.update(image, index=int(i), time=float(t))
+                for image, i, t in zip(frames, frame_index, frame_time, strict=True)
+            ]
+            return self._stack(samples, frame_index, frame_time)
+        images = [as_image(image, "frame") for image in frames]
+        for image in images:
+            if image.shape != self.shape:
+                raise InvalidInputError(
+                    f"frame has shape {image.shape}, the reference {self.shape}; all frames "
+                    "of a measurement must have the same size"
+                )
+        points = len(self.points)
+
+        def cut(rows: NDArray[np.intp], centre: NDArray[np.intp]) -> NDArray[Any]:
+            stack = np.empty((len(rows), *self._basis.shape), dtype=self.dtype)
+            frame_of = rows // points
+            # Rows come in order: one cut per frame that has any.
+            starts = np.flatnonzero(np.diff(frame_of, prepend=-1))
+            ends = [*starts[1:], len(rows)]
+            for first, last in zip(starts, ends, strict=True):
+                stack[first:last] = self._cut(images[frame_of[first]], centre[first:last])
+            return stack
+
+        rows = count * points
+        everything = np.arange(rows)
+        reference = np.tile(self._centre, (count, 1))
+        stack = cut(everything, reference)
+        shift = np.tile(self._shift, (count, 1))
+        basis = self._basis
+        spectra, energy = _windowed_spectra(stack, basis, shift[:, 0], shift[:, 1])
+        bad = _degenerate(stack, energy, basis)
+        x, y, _ = _integer_peak(self._cross(spectra, count), basis.shape)
+        offset = np.zeros((rows, 2), dtype=np.intp)
+        state = _Passes(
+            np.stack([x, y], axis=1),
+            offset,
+            stack,
+            np.ones(rows, dtype=bool),
+            np.zeros((rows, 2)),
+            spectra,
+            energy,
+            np.zeros(rows),
+        )
+        state = self._settle(state, cut, bad, np.full(rows, np.inf), forced=True, frames=count)
+        quality = self._correlation(state.peak, state.energy, count)
+        quality = np.where(bad | ~state.inside, 0.0, quality).reshape(count, points)
+        lost = (bad | ~state.inside).reshape(count, points) | ~(quality >= self.min_quality)
+        relative = state.estimate.reshape(count, points, 2)
+        # A point the search from its fixed position loses (moved beyond its reach, or
+        # a knock) may still be found from the frame before, as update() does: from
+        # the first frame with a loss, the frames go through update() one by one.
+        redo = int(np.argmax(lost.any(axis=1))) if lost.any() else count
+        block = self._block(
+            self._base + relative[:redo],
+            quality[:redo],
+            lost[:redo],
+            frame_index[:redo],
+            frame_time[:redo],
+        )
+        if redo:
+            self._after_block(relative[:redo], quality[:redo], lost[:redo], frame_index[:redo])
+        if redo == count:
+            return block
+        samples = [
+            self.update(images[m], index=int(frame_index[m]), time=float(frame_time[m]))
+            for m in range(redo, count)
+        ]
+        return block.join(self._stack(samples, frame_index[redo:], frame_time[redo:]))
+
+    def _stack(self, samples: list[Sample], frame: NDArray[np.int64], time: Float) -> SampleBlock:
+        points, gauges = len(self.points), len(self.extensometers)
+
+        def rows(name: str, width: int) -> Float:
+            return np.array([getattr(s, name) for s in samples]).reshape(len(samples), width)
+
+        return SampleBlock(
+            frame=frame,
+            time=time,
+            points=self._names,
+            u=rows("u", points),
+            v=rows("v", points),
+            quality=rows("quality", points),
+            x=rows("x", points),
+            y=rows("y", points),
+            extensometers=self._gauge_names,
+            dx=rows("dx", gauges),
+            dy=rows("dy", gauges),
+            extension=rows("extension", gauges),
+            strain=rows("strain", gauges),
+            unit="px" if self.scale is None else "mm",
+        )
+
+    def _block(
+        self,
+        displacement: Float,
+        quality: Float,
+        lost: NDArray[np.bool_],
+        frame: NDArray[np.int64],
+        time: Float,
+    ) -> SampleBlock:
+        raw, corrected, (dx, dy, extension, strain) = self._readings(displacement, lost)
+        return SampleBlock(
+            frame=frame,
+            time=time,
+            points=self._names,
+            u=corrected[:, :, 0],
+            v=corrected[:, :, 1],
+            quality=quality,
+            x=self._position[:, 0] + raw[:, :, 0],
+            y=self._position[:, 1] + raw[:, :, 1],
+            extensometers=self._gauge_names,
+            dx=dx,
+            dy=dy,
+            extension=extension,
+            strain=strain,
+            unit="px" if self.scale is None else "mm",
+        )
+
+    def _after_block(
+        self,
+        relative: Float,
+        quality: Float,
+        lost: NDArray[np.bool_],
+        frame: NDArray[np.int64],
+    ) -> None:
+        """Warn of the points lost in a block; carry its last frames into the next."""
+        before = np.vstack([self._lost[None], lost[:-1]])
+        for row in np.flatnonzero((lost & ~before).any(axis=1)):
+            details = ", ".join(
+                f"{self.points[k].name} (quality {quality[row, k]:.2f})"
+                for k in np.flatnonzero(lost[row] & ~before[row])
+            )
+            warnings.warn(
+                f"frame {int(frame[row])}: lost {details}; below min_quality "
+                f"{self.min_quality} or out of the frame, reported as NaN until found again",
+                DegenerateSubsetWarning,
+                stacklevel=3,
+            )
+        previous = (
+            self._prior if len(relative) == 1 else np.where(lost[-2][:, None], np.nan, relative[-2])
+        )
+        last = relative[-1]
+        self._lost = lost[-1]
+        self._velocity = np.where(np.isfinite(previous), last - previous, 0.0)
+        self._velocity[self._lost] = 0.0
+        self._prior = np.where(self._lost[:, None], np.nan, last)
+        self._quality = np.where(self._lost, 1.0, quality[-1])
+        self._count += len(relative)
+
     def track(
         self, frames: Iterable[Any], *, times: Iterable[float] | None = None
     ) -> Iterator[Sample]:
@@ -443,15 +748,30 @@ class Tracker:
         offset: NDArray[np.intp] = np.rint(self._last - self._base).astype(np.intp)
         return offset
 
-    def _place(self, offset: NDArray[np.intp]) -> tuple[NDArray[np.intp], NDArray[np.bool_]]:
+    def _place(
+        self, offset: NDArray[np.intp], reference: NDArray[np.intp] | None = None
+    ) -> tuple[NDArray[np.intp], NDArray[np.bool_]]:
         """Subset centres for whole-pixel offsets, and which fit in the frame.
 
+        `reference` holds the reference centre of each row (the points' own by default).
         A subset that does not fit is cut at its reference centre instead, and flagged.
         """
-        centre = self._centre + offset
+        if reference is None:
+            reference = self._centre
+        centre = reference + offset
         inside = self._fits(centre)
-        placed: NDArray[np.intp] = np.where(inside[:, None], centre, self._centre)
+        placed: NDArray[np.intp] = np.where(inside[:, None], centre, reference)
         return placed, inside
+
+    def _cross(self, spectra: NDArray[Any], frames: int) -> NDArray[Any]:
+        """Cross-power spectra of the current subsets of `frames` frames, K rows each."""
+        if frames == 1:
+            cross: NDArray[Any] = self._spectra * spectra
+            return cross
+        tail = spectra.shape[1:]
+        count = len(self.points)
+        cross = self._spectra * spectra.reshape(frames, count, *tail)
+        return cross.reshape(-1, *tail)
 
     def _search(
         self, image: NDArray[Any], which: NDArray[np.intp], offset: NDArray[np.intp]
@@ -480,13 +800,11 @@ class Tracker:
         """
         basis = self._basis
         count = len(self.points)
-        floor = max(0.1 / self.upsample, _FLOOR)
         # Smooth motion is predicted to a few thousandths of a pixel from the last two
         # frames, which spares the second pass.
         prior = self._prior + self._velocity
         change = np.full(count, np.inf)
         warm = np.asarray(np.isfinite(prior).all(axis=1), dtype=bool)
-        passes = 0
         if warm.any():
             # Points start where the last frames left them: one aligned pass, unless the
             # pattern jumped further than Newton reaches. (Points without a start, lost
@@ -523,36 +841,18 @@ class Tracker:
             estimate[cold], stack[cold], inside[cold], bad[cold] = self._search(image, cold, start)
             offset[cold] = start[cold]
             change[cold] = np.inf
-        for _ in range(self.iterations):
-            # Each aligned pass cuts the error of the last many-fold: stop once the
-            # error left, predicted from the last change, is below a tenth of 1/κ.
-            settled = np.where(inside & ~bad, change, 0.0)
-            if not cold.size and not np.nanmax(settled, initial=0.0) * self._contraction >= floor:
-                break
-            new_offset = np.rint(estimate).astype(np.intp)
-            moved = np.flatnonzero((new_offset != offset).any(axis=1))
-            if moved.size:
-                offset = new_offset
-                centre, now_inside = self._place(offset)
-                inside = inside & now_inside
-                stack[moved] = self._cut(image, centre[moved])
-            fraction = estimate - offset
-            shift = self._shift + fraction
-            spectra, energy = _windowed_spectra(stack, basis, shift[:, 0], shift[:, 1])
-            x, y, peak = _refine_peak(
-                self._spectra * spectra,
-                fraction[:, 0],
-                fraction[:, 1],
-                basis,
-                _NEWTON_STEPS[0 if cold.size else 1],
-            )
-            new_estimate: Float = np.stack([x, y], axis=1) + offset
-            change = np.abs(new_estimate - estimate).max(axis=1)
-            estimate = new_estimate
-            cold = cold[:0]
-            passes += 1
-        if passes or not warm.any():
-            quality = self._correlation(peak, energy)
+        settled = _Passes(estimate, offset, stack, inside, fraction, spectra, energy, peak)
+        settled = self._settle(
+            settled,
+            lambda rows, centre: self._cut(image, centre),
+            bad,
+            change,
+            forced=bool(cold.size),
+        )
+        estimate, offset, inside = settled.estimate, settled.offset, settled.inside
+        fraction, spectra, energy = settled.fraction, settled.spectra, settled.energy
+        if settled.passes or not warm.any():
+            quality = self._correlation(settled.peak, energy)
         quality = np.where(bad | ~inside, 0.0, quality)
         lost: NDArray[np.bool_] = bad | ~inside | ~(quality >= self.min_quality)
         return _Measured(
@@ -567,9 +867,65 @@ class Tracker:
             energy=energy,
         )
 
-    def _correlation(self, peak: Float, energy: NDArray[np.floating[Any]]) -> Float:
+    def _settle(
+        self,
+        state: _Passes,
+        cut: Callable[[NDArray[np.intp], NDArray[np.intp]], NDArray[Any]],
+        bad: NDArray[np.bool_],
+        change: Float,
+        *,
+        forced: bool,
+        frames: int = 1,
+    ) -> _Passes:
+        """Re-centre subsets on their estimates until the error left is below 1/(10 κ).
+
+        Rows are the points of `frames` consecutive frames; `cut(rows, centres)` cuts the
+        current subsets of those rows. `forced`: make one pass whatever the last change
+        (the estimates come from the integer peak).
+        """
+        basis = self._basis
+        floor = max(0.1 / self.upsample, _FLOOR)
+        reference = self._centre if frames == 1 else np.tile(self._centre, (frames, 1))
+        base_shift = self._shift if frames == 1 else np.tile(self._shift, (frames, 1))
+        estimate, offset, stack, inside = state.estimate, state.offset, state.stack, state.inside
+        fraction, spectra, energy, peak = state.fraction, state.spectra, state.energy, state.peak
+        passes = 0
+        for _ in range(self.iterations):
+            # Each aligned pass cuts the error of the last many-fold: stop once the
+            # error left, predicted from the last change, is below a tenth of 1/κ.
+            settled = np.where(inside & ~bad, change, 0.0)
+            if not forced and not np.nanmax(settled, initial=0.0) * self._contraction >= floor:
+                break
+            new_offset = np.rint(estimate).astype(np.intp)
+            moved = np.flatnonzero((new_offset != offset).any(axis=1))
+            if moved.size:
+                offset = new_offset
+                centre, now_inside = self._place(offset, reference)
+                inside = inside & now_inside
+                stack[moved] = cut(moved, centre[moved])
+            fraction = estimate - offset
+            shift = base_shift + fraction
+            spectra, energy = _windowed_spectra(stack, basis, shift[:, 0], shift[:, 1])
+            x, y, peak = _refine_peak(
+                self._cross(spectra, frames),
+                fraction[:, 0],
+                fraction[:, 1],
+                basis,
+                _NEWTON_STEPS[0 if forced else 1],
+            )
+            new_estimate: Float = np.stack([x, y], axis=1) + offset
+            change = np.abs(new_estimate - estimate).max(axis=1)
+            estimate = new_estimate
+            forced = False
+            passes += 1
+        return _Passes(estimate, offset, stack, inside, fraction, spectra, energy, peak, passes)
+
+    def _correlation(
+        self, peak: Float, energy: NDArray[np.floating[Any]], frames: int = 1
+    ) -> Float:
+        reference = self._energy if frames == 1 else np.tile(self._energy, frames)
         with np.errstate(divide="ignore", invalid="ignore"):
-            quality: Float = peak / np.sqrt(self._energy * energy)
+            quality: Float = peak / np.sqrt(reference * energy)
         quality[~np.isfinite(quality)] = 0.0
         np.minimum(quality, 1.0, out=quality)
         np.maximum(quality, -1.0, out=quality)
@@ -617,6 +973,45 @@ class Tracker:
         self._velocity[which] = 0.0
         self._quality[which] = 1.0
 
+    def _readings(
+        self, displacement: Float, lost: NDArray[np.bool_]
+    ) -> tuple[Float, Float, tuple[Float, Float, Float, Float]]:
+        """Displacements on the 1/κ grid and extensometer readings of M frames.
+
+        `displacement` is (M, K, 2) and `lost` (M, K). Returns the raw displacements in
+        px, the reported ones (corrected by the reference point, in the output unit)
+        and ``dx, dy, extension, strain``, each (M, E).
+        """
+        # Reported on the 1/κ grid that the user asked for (thesis eq. 3.13).
+        raw = np.where(
+            lost[..., None], np.nan, np.round(displacement * self.upsample) / self.upsample
+        )
+        corrected = raw
+        if self._reference_index is not None:
+            corrected = raw - raw[:, self._reference_index, None]
+            corrected[:, self._reference_index] = raw[:, self._reference_index]
+        frames, gauges = raw.shape[0], len(self._ends)
+        factor = 1.0 if self.scale is None else 1.0 / self.scale.px_per_mm
+        if not gauges:
+            empty = np.zeros((frames, 0))
+            return raw, corrected * factor, (empty, empty, empty, empty)
+        a = np.broadcast_to(self._position[self._ends[:, 0]], (frames, gauges, 2))
+        b = np.broadcast_to(self._position[self._ends[:, 1]], (frames, gauges, 2))
+        dx, dy, extension, strain = extensometer_readings(
+            a.reshape(-1, 2),
+            b.reshape(-1, 2),
+            raw[:, self._ends[:, 0]].reshape(-1, 2),
+            raw[:, self._ends[:, 1]].reshape(-1, 2),
+        )
+        shape = (frames, gauges)
+        readings = (
+            dx.reshape(shape) * factor,
+            dy.reshape(shape) * factor,
+            extension.reshape(shape) * factor,
+            strain.reshape(shape),
+        )
+        return raw, corrected * factor, readings
+
     def _sample(
         self,
         displacement: Float,
@@ -625,36 +1020,20 @@ class Tracker:
         index: int | None,
         time: float | None,
     ) -> Sample:
-        # Reported on the 1/κ grid that the user asked for (thesis eq. 3.13).
-        raw = np.where(
-            lost[:, None], np.nan, np.round(displacement * self.upsample) / self.upsample
-        )
-        corrected = raw
-        if self._reference_index is not None:
-            corrected = raw - raw[self._reference_index]
-            corrected[self._reference_index] = raw[self._reference_index]
-        a = self._position[self._ends[:, 0]]
-        b = self._position[self._ends[:, 1]]
-        if len(self._ends):
-            dx, dy, extension, strain = extensometer_readings(
-                a, b, raw[self._ends[:, 0]], raw[self._ends[:, 1]]
-            )
-        else:
-            dx = dy = extension = strain = np.zeros(0)
-        factor = 1.0 if self.scale is None else 1.0 / self.scale.px_per_mm
+        raw, corrected, (dx, dy, extension, strain) = self._readings(displacement[None], lost[None])
         return Sample(
             frame=self._count if index is None else int(index),
             time=float("nan") if time is None else float(time),
             points=self._names,
-            u=corrected[:, 0] * factor,
-            v=corrected[:, 1] * factor,
+            u=corrected[0, :, 0],
+            v=corrected[0, :, 1],
             quality=quality,
-            x=self._position[:, 0] + raw[:, 0],
-            y=self._position[:, 1] + raw[:, 1],
+            x=self._position[:, 0] + raw[0, :, 0],
+            y=self._position[:, 1] + raw[0, :, 1],
             extensometers=self._gauge_names,
-            dx=dx * factor,
-            dy=dy * factor,
-            extension=extension * factor,
-            strain=strain,
+            dx=dx[0],
+            dy=dy[0],
+            extension=extension[0],
+            strain=strain[0],
             unit="px" if self.scale is None else "mm",
         )

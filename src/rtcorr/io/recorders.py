@@ -266,6 +266,30 @@ class _Syncer:
             self._thread.join()
 
 
+def _reopen(folder: Path, columns: tuple[str, ...]) -> tuple[IO[str], int]:
+    """Open ``results.csv`` of `folder` for appending; return it and its rows."""
+    path = folder / RESULTS_FILE
+    try:
+        data = path.read_bytes()
+    except OSError as error:
+        raise InvalidInputError(f"cannot append to {path}: {error}") from None
+    header = data.split(b"\n", 1)[0].decode("utf-8", "replace").strip()
+    if header.split(",") != list(columns):
+        raise InvalidInputError(
+            f"cannot append to {path}: its columns {header.split(',')} are not "
+            f"{list(columns)}"
+        )
+    # Drop a last line cut short (and the zero bytes of a power cut) before appending.
+    end = data.rstrip(b"\0").rfind(b"\n") + 1
+    if end != len(data):
+        with open(path, "r+b") as file:
+            file.truncate(end)
+            file.flush()
+            os.fsync(file.fileno())
+    rows = data.count(b"\n", 0, end) - 1
+    return open(path, "a", encoding="utf-8", newline="\n"), rows
+
+
 class ResultsRecorder:
     r"""Write a measurement's results folder row by row: ``results.csv``, ``meta.json``, frames.
 
@@ -302,6 +326,11 @@ class ResultsRecorder:
         Seconds between fsyncs of what was written (default 1.0): at most this much is
         lost in a power cut. 0 fsyncs in every :meth:`put` (slow); None only at
         :meth:`close` (a crash of the process still loses nothing).
+    append : bool, optional
+        Go on writing the results folder `folder` itself, which must hold a
+        ``results.csv`` with these very columns (resuming an interrupted measurement): a
+        last line cut short by a crash is dropped, rows are appended after the others
+        and ``meta.json`` is replaced by `meta`. Default False: a new folder.
 
     Attributes
     ----------
@@ -326,6 +355,7 @@ class ResultsRecorder:
         *,
         save_frames: bool = False,
         fsync_interval: float | None = 1.0,
+        append: bool = False,
     ) -> None:
         self.columns = tuple(columns)
         self._check_columns(self.columns)
@@ -357,6 +387,14 @@ class ResultsRecorder:
         self._saved = 0
         self._closed = False
 
+        if append:
+            self.folder = Path(folder)
+            self._frames = self.folder / FRAMES_FOLDER if save_frames else None
+            self._file, self.rows = _reopen(self.folder, self.columns)
+            _write_json(self.folder / META_FILE, document)
+            self._syncer = _Syncer(self._file, self._frames, fsync_interval)
+            self._finalizer = weakref.finalize(self, self._syncer.stop)
+            return
         self.folder = _new_folder(Path(folder))
         self._frames = self.folder / FRAMES_FOLDER if save_frames else None
         try:
@@ -490,6 +528,60 @@ class ResultsRecorder:
         if array is not None:
             saved = self._save(index, array)
         self._syncer.written(saved)
+
+    def put_many(self, frames: Any, times: Any, values: Any) -> None:
+        """Write a block of rows with one write: the batch engine's path.
+
+        Parameters
+        ----------
+        frames : array_like of int, shape (M,)
+            Frame indices, non-negative.
+        times : array_like, shape (M,)
+            Time stamps in s (NaN allowed).
+        values : array_like, shape (M, C - 2)
+            The other columns, in the recorder's order (:meth:`rtcorr.SampleBlock.values`).
+
+        Raises
+        ------
+        InvalidInputError
+            When the shapes do not match the recorder's columns or a frame index is not
+            a non-negative integer; nothing is written then.
+        RtcorrError
+            When the recorder is closed, or the background fsync failed.
+        """
+        if self._closed:
+            raise RtcorrError(f"the recorder of {self.folder} is closed; open a new one")
+        if self._syncer.error is not None:
+            raise RtcorrError(
+                f"the results in {self.folder} could not be made durable: {self._syncer.error}"
+            ) from self._syncer.error
+        if self._frame_at != 0 or self.columns[1] != "time_s":
+            raise InvalidInputError("put_many needs the columns frame, time_s, ... in this order")
+        frames = np.asarray(frames)
+        times = np.asarray(times, dtype=np.float64)
+        values = np.asarray(values, dtype=np.float64)
+        count = len(frames)
+        if frames.shape != (count,) or times.shape != (count,) or (
+            values.shape != (count, len(self.columns) - 2)
+        ):
+            raise InvalidInputError(
+                f"put_many needs frames and times of shape (M,) and values of shape "
+                f"(M, {len(self.columns) - 2}); got {frames.shape}, {times.shape} and "
+                f"{values.shape}"
+            )
+        if frames.dtype.kind not in "iu" or (count and frames.min() < 0):
+            raise InvalidInputError(f"frame indices must be integers ≥ 0, got {frames!r}")
+        # repr, as `put` writes each double: the shortest text that reads back exactly.
+        text = "".join(
+            f"{frame},{time!r},{','.join(map(repr, row))}\n"
+            for frame, time, row in zip(
+                frames.tolist(), times.tolist(), values.tolist(), strict=True
+            )
+        )
+        self._file.write(text)
+        self._file.flush()
+        self.rows += count
+        self._syncer.written(None)
 
     def _save(self, index: int, image: NDArray[Any]) -> str:
         assert self._frames is not None
