@@ -1,9 +1,10 @@
 """Batch engine throughput and memory, against a scikit-image phase_cross_correlation loop.
 
 (1) one 50 x 50 subset at kappa = 200 on a memory-mapped MRAW (default 20,000 frames of
-128 x 128): frames/s end to end with 1 and 2 workers, peak memory of the parent
-(tracemalloc) and of the children (ru_maxrss); (2) a 100,000-frame 64 x 64 MRAW: peak RSS
-of self and children; (3) Dask LocalCluster with 2 workers against 1 worker.
+128 x 128): frames/s end to end in this process and with a pool of 2 workers, peak
+Python memory of the parent (tracemalloc); (2) a 100,000-frame 64 x 64 MRAW measured in a
+fresh process: its peak RSS and its workers'; (3) Dask LocalCluster with 2 workers against
+1 worker on that long sequence.
 
 Run: python benchmarks/bench_batch.py [--frames 20000] [--long 100000] [--skimage 1000]
 """
@@ -71,6 +72,55 @@ def _run(
     return summary.frames / seconds, peak / 2**20
 
 
+_LONG_RUN = """
+import json, sys, threading, time
+import psutil
+from rtcorr.app.batch import measure_batch
+from rtcorr.core.gauges import Point
+from rtcorr.io.config import MeasurementConfig
+
+peak = {"pss": 0.0, "rss": 0.0}
+done = threading.Event()
+
+def watch():
+    # The whole tree: this process, the fork server and the workers. PSS counts a page
+    # shared by n processes as 1/n in each, so its sum is the memory the run holds.
+    me = psutil.Process()
+    while not done.wait(0.1):
+        pss = rss = 0
+        for process in [me, *me.children(recursive=True)]:
+            try:
+                info = process.memory_full_info()
+            except psutil.Error:
+                continue
+            pss, rss = pss + info.pss, rss + info.rss
+        peak["pss"], peak["rss"] = max(peak["pss"], pss / 2**20), max(peak["rss"], rss / 2**20)
+
+threading.Thread(target=watch, daemon=True).start()
+config = MeasurementConfig(subset=50, upsample=200, points=(Point("p", 32, 32),))
+summary = measure_batch(sys.argv[1], config=config, out=sys.argv[2], workers=int(sys.argv[3]),
+                        hdf5=True, progress=False)
+done.set()
+print(json.dumps({"frames": summary.frames, "seconds": summary.seconds, **peak}))
+"""
+
+
+def _long_run(path: str, out: Path, workers: int) -> dict[str, float]:
+    """`measure_batch` in a fresh process: its own peak RSS, not the benchmark's."""
+    import json
+    import subprocess
+    import sys
+
+    done = subprocess.run(
+        [sys.executable, "-c", _LONG_RUN, path, str(out), str(workers)],
+        check=True,
+        capture_output=True,
+        text=True,
+    )
+    result: dict[str, float] = json.loads(done.stdout.strip().splitlines()[-1])
+    return result
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--frames", type=int, default=20_000)
@@ -83,40 +133,44 @@ def main() -> None:
         path = _mraw(folder, args.frames, 128)
         rate = _skimage(path, args.skimage, 128)
         print(f"skimage phase_cross_correlation loop (1 process): {rate:8.0f} frames/s")
-        print(f"(1) {args.frames} frames of 128x128 MRAW, one 50x50 subset, kappa=200")
+        print(
+            f"(1) {args.frames} frames of 128x128 MRAW, one 50x50 subset, kappa=200 (target 5000)"
+        )
         for workers in (1, args.workers):
             fps, _ = _run(path, folder / f"out{workers}", 128, workers=workers)
-            _, peak = _run(path, folder / f"mem{workers}", 128, trace=True, workers=args.workers)
+            _, peak = _run(path, folder / f"mem{workers}", 128, trace=True, workers=workers)
+            where = "in this process" if workers == 1 else "process pool"
             print(
-                f"    workers={workers}: {fps:8.0f} frames/s end to end; parent tracemalloc "
-                f"peak {peak:6.1f} MB; children max RSS {_rss_mb(resource.RUSAGE_CHILDREN):6.0f} MB"
+                f"    workers={workers} ({where}): {fps:8.0f} frames/s end to end "
+                f"({fps / rate:.0f}x skimage); parent tracemalloc peak {peak:6.1f} MB"
             )
-        half = _mraw(folder, args.frames // 4, 128)
-        _, peak = _run(half, folder / "quarter", 128, trace=True, workers=args.workers)
+        quarter = _mraw(folder, args.frames // 4, 128)
+        _, peak = _run(quarter, folder / "quarter", 128, trace=True, workers=args.workers)
         print(
             f"    {args.frames // 4} frames: parent tracemalloc peak {peak:6.1f} MB "
             "(flat in length)"
         )
         long = _mraw(folder, args.long, 64)
-        config_size = 64
-        start = time.perf_counter()
-        summary = measure_batch(
-            long, config=MeasurementConfig(subset=50, upsample=200, points=(Point("p", 32, 32),)),
-            out=folder / "long", workers=args.workers, progress=False,
-        )  # fmt: skip
-        seconds = time.perf_counter() - start
+        run = _long_run(long, folder / "long", args.workers)
         print(
-            f"(2) {summary.frames} frames of {config_size}x{config_size}: "
-            f"{summary.frames / seconds:8.0f} frames/s; peak RSS self "
-            f"{_rss_mb(resource.RUSAGE_SELF):6.0f} MB, children "
-            f"{_rss_mb(resource.RUSAGE_CHILDREN):6.0f} MB (target < 500 MB)"
+            f"(2) {run['frames']:.0f} frames of 64x64, {args.workers} workers, in a fresh process: "
+            f"{run['frames'] / run['seconds']:8.0f} frames/s; peak memory of the process tree "
+            f"{run['pss']:4.0f} MB PSS (sum of RSS, shared pages counted in each process: "
+            f"{run['rss']:4.0f} MB; target < 500 MB)"
         )
+        config = MeasurementConfig(subset=50, upsample=200, points=(Point("p", 32, 32),))
         rates = {}
         for workers in (1, args.workers):
-            rates[workers], _ = _run(
-                path, folder / f"dask{workers}", 128, workers=workers, scheduler="local"
+            start = time.perf_counter()
+            summary = measure_batch(
+                long, config=config, out=folder / f"dask{workers}", workers=workers,
+                scheduler="local", progress=False,
+            )  # fmt: skip
+            rates[workers] = summary.frames / (time.perf_counter() - start)
+            print(
+                f"(3) Dask LocalCluster, {workers} worker(s), the {args.long} frames of (2): "
+                f"{rates[workers]:8.0f} frames/s end to end (cluster start included)"
             )
-            print(f"(3) Dask LocalCluster {workers} worker(s): {rates[workers]:8.0f} frames/s")
         print(f"    ratio {args.workers} vs 1: {rates[args.workers] / rates[1]:.2f}x (target 1.7x)")
 
 

@@ -74,6 +74,11 @@ CHUNK = 256
 #: Bytes of frames held for one Tracker.update_many call: 256 frames of 256 × 256 px.
 _BLOCK_BYTES = 16 * 2**20
 HDF5_FILE = "results.h5"
+#: Chunks queued per worker: enough that none waits for the next while the parent
+#: writes, or while a scheduler's round trip (milliseconds for Dask) goes by.
+_IN_FLIGHT = 4
+#: Rows gathered before each append to results.h5.
+_HDF5_ROWS = 8192
 
 
 @dataclass(frozen=True)
@@ -262,6 +267,9 @@ def _results(
         return
     if scheduler is None:
         context = multiprocessing.get_context("forkserver")
+        # Imported once in the fork server, these pages are shared by all workers
+        # instead of loaded by each (pyMRAW brings numba: 100 MB a process).
+        context.set_forkserver_preload(["rtcorr.app.batch", "pyMRAW"])
         with concurrent.futures.ProcessPoolExecutor(
             max_workers=workers, mp_context=context, initializer=_ignore_sigint
         ) as pool:
@@ -272,7 +280,7 @@ def _results(
                     lambda future: future.cancel(),
                     chunks,
                     job,
-                    2 * workers,
+                    _IN_FLIGHT * workers,
                 )
             finally:
                 pool.shutdown(wait=True, cancel_futures=True)
@@ -313,7 +321,7 @@ def _dask_results(
             lambda future: future.cancel(),
             chunks,
             job,
-            2 * threads,
+            _IN_FLIGHT * threads,
         )
     finally:
         client.close()
@@ -325,7 +333,12 @@ def _dask_results(
 
 
 class _Hdf5:
-    """``results.h5``: one resizable dataset per column, rows appended in order."""
+    """``results.h5``: one resizable dataset per column, rows appended in order.
+
+    Rows are appended in blocks of `_HDF5_ROWS`: a resize and a write per column cost
+    about a millisecond, a fifth of a worker's chunk. What a crash keeps from the last
+    block is in ``results.csv``, from which a resumed run rebuilds the copy.
+    """
 
     def __init__(self, path: Path, columns: list[str], attrs: dict[str, Any]) -> None:
         import h5py
@@ -348,6 +361,8 @@ class _Hdf5:
         for key, value in attrs.items():
             handle.attrs[key] = value
         self.file = handle
+        self._pending: list[_Rows] = []
+        self._count = 0
 
     @property
     def rows(self) -> int:
@@ -369,15 +384,32 @@ class _Hdf5:
         self.file.flush()
 
     def append_rows(self, rows: _Rows) -> None:
-        columns: dict[str, NDArray[Any]] = {"frame": rows.frames, "time_s": rows.times}
+        self._pending.append(rows)
+        self._count += len(rows.frames)
+        if self._count >= _HDF5_ROWS:
+            self.flush()
+
+    def flush(self) -> None:
+        if not self._pending:
+            return
+        values = np.concatenate([rows.values for rows in self._pending])
+        columns: dict[str, NDArray[Any]] = {
+            "frame": np.concatenate([rows.frames for rows in self._pending]),
+            "time_s": np.concatenate([rows.times for rows in self._pending]),
+        }
         for k, name in enumerate(self.columns[2:]):
-            columns[name] = rows.values[:, k]
+            columns[name] = values[:, k]
+        self._pending.clear()
+        self._count = 0
         self.append(columns)
 
     def close(self) -> None:
         if self.file is not None:
-            self.file.close()
-            self.file = None
+            try:
+                self.flush()
+            finally:
+                self.file.close()
+                self.file = None
 
 
 # -- progress ---------------------------------------------------------------------------

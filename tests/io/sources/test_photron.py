@@ -11,7 +11,7 @@ import numpy as np
 import pyMRAW
 import pytest
 
-from rtcorr.io.sources import Photron, SourceOpenError, open_source
+from rtcorr.io.sources import Photron, SourceOpenError, open_source, photron
 
 
 def test_showcase_recording(photron_showcase: Path) -> None:
@@ -49,7 +49,7 @@ def test_reading_the_last_frame_does_not_load_the_file(photron_showcase: Path) -
     try:
         with Photron(photron_showcase) as seq:
             frame = seq.get_frame(74)
-            images = seq._images
+            images = seq._window
             assert isinstance(images, np.memmap)  # the file is mapped, not read
             assert frame.image is not None
             assert frame.image.base is None
@@ -81,6 +81,22 @@ def test_bit_depths_round_trip_full_range(tmp_path: Path, bits: int, writers: An
         images, _ = pyMRAW.load_video(str(cih))
         with open_source(cih) as seq:
             np.testing.assert_array_equal(seq[-1].image, images[-1])
+
+
+@pytest.mark.parametrize("bits", [8, 12, 16])
+def test_frames_across_map_windows(
+    tmp_path: Path, bits: int, writers: Any, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # A map of three frames at a time: every frame read, in order and out of it, is the
+    # one written, and no more than a window of the file is mapped at once.
+    frames = full_range(bits, count=10)
+    cih = writers.write_mraw(tmp_path / "w.cih", frames, bits, 1000.0, 1)
+    monkeypatch.setattr(photron, "_WINDOW_BYTES", 3 * 10 * 16 * bits // 8)
+    with open_source(cih) as seq:
+        for i in [*range(10), 9, 0, 5, 4, 8, 2]:
+            np.testing.assert_array_equal(seq[i].image, frames[i])
+            assert len(seq._window) <= 3
+            assert seq._window_start <= i < seq._window_start + len(seq._window)
 
 
 def test_truncated_mraw_gives_error_frames(tmp_path: Path, writers: Any) -> None:

@@ -1,11 +1,13 @@
 """Photron high-speed recordings, ``.cih``/``.cihx`` + ``.mraw``: `Photron` (pyMRAW).
 
 The header is parsed by pyMRAW (``get_cih``, ``check_exceptions``); the ``.mraw`` beside it
-is memory-mapped and never read whole: 8 and 16-bit files through pyMRAW's
-``load_images`` (a `numpy.memmap`), 12-bit packed files as a byte map from which each
-frame's 1.5 bytes per pixel are unpacked by pyMRAW's own ``nb_read_uint12`` when the frame
-is asked for. (``pyMRAW.load_video`` unpacks a 12-bit file whole, which a long recording
-does not fit.) A frame is returned as an ordinary array, a copy of its slice of the map.
+is memory-mapped and never read whole: 8 and 16-bit frames are mapped as pyMRAW's
+``load_images`` maps them (a `numpy.memmap` in native byte order), 12-bit packed files as
+bytes from which each frame's 1.5 bytes per pixel are unpacked by pyMRAW's own
+``nb_read_uint12`` when the frame is asked for. (``pyMRAW.load_video`` unpacks a 12-bit
+file whole, which a long recording does not fit.) The map covers 64 MB of the file at a
+time, so that a long recording read to its end leaves no more than that resident. A frame
+is returned as an ordinary array, a copy of its slice of the map.
 
 *Honest times.* A Photron camera records at ``Record Rate(fps)`` and may save only every
 ``Save Step``-th frame (``skipFrame`` in a ``.cihx``). Consecutive saved frames are then
@@ -37,6 +39,9 @@ from rtcorr.io.sources._base import (
     import_optional,
 )
 from rtcorr.io.sources.errors import SourceOpenError
+
+#: Bytes of the file mapped at a time.
+_WINDOW_BYTES = 64 * 2**20
 
 __all__ = ["Photron"]
 
@@ -191,31 +196,28 @@ class Photron(FrameSequence):
         self._frame_bytes = frame_bytes
         self._available = available
         self._count = total
-        self._images: npt.NDArray[Any] | None = None
-        self._packed: npt.NDArray[np.uint8] | None = None
         self._unpack12 = pymraw.nb_read_uint12
+        self._shape = (rows, cols)
+        self._mraw = mraw
+        # The file is mapped a window at a time: the pages of a map count in the process's
+        # resident memory once read, so a whole-file map of a long recording would grow
+        # it by the file's size as the frames go by.
+        self._window_frames = max(1, _WINDOW_BYTES // frame_bytes)
+        self._window_start = -1
+        self._window: npt.NDArray[Any] | None = None
         try:
-            if bits == 12:
-                self._packed = np.memmap(
-                    mraw, dtype=np.uint8, mode="r", shape=(available * frame_bytes,)
-                )
-            else:
-                self._images = pymraw.load_images(
-                    str(mraw), rows, cols, available, bits, roll_axis=False
-                )
+            self._map(0)
         except Exception as exc:
             raise SourceOpenError(
                 f"photron: could not map {mraw}: {describe_exception(exc)}"
             ) from exc
 
-        self._shape = (rows, cols)
         self._dtype = np.dtype(np.uint8 if bits == 8 else np.uint16)
         self._bit_depth = bits
         self._record_rate = record_rate
         self._save_step = save_step
         self._frame_rate = record_rate / save_step if record_rate else None
         self._start_frame = int(_number(cih.get("Start Frame", 0)) or 0)
-        self._mraw = mraw
         self._extra = {
             "mraw": str(mraw),
             "record_rate": record_rate,
@@ -267,15 +269,31 @@ class Photron(FrameSequence):
                 f"{self._count} frames its header announces (truncated copy?)",
                 meta,
             )
-        if self._packed is not None:
-            start = index * self._frame_bytes
-            chunk = np.asarray(self._packed[start : start + self._frame_bytes])
-            image = np.asarray(self._unpack12(chunk)).reshape(self._shape)
+        if not self._window_start <= index < self._window_start + self._window_frames:
+            self._map(index)
+        assert self._window is not None
+        data = self._window[index - self._window_start]
+        if self._bits == 12:
+            image = np.asarray(self._unpack12(np.asarray(data))).reshape(self._shape)
         else:
-            assert self._images is not None
-            image = np.array(self._images[index])
+            image = np.array(data)
         return self._make_frame(index, self._time(index), image, meta)
 
+    def _map(self, index: int) -> None:
+        """Map the window of frames that holds frame `index`, unmapping the last one."""
+        start = index - index % self._window_frames
+        count = min(self._window_frames, self._available - start)
+        self._window = None
+        if self._bits == 12:
+            shape: tuple[int, ...] = (count, self._frame_bytes)
+            dtype: Any = np.uint8
+        else:
+            shape, dtype = (count, *self._shape), np.uint8 if self._bits == 8 else np.uint16
+        # Native byte order, as pyMRAW's load_images maps 16-bit files.
+        self._window = np.memmap(
+            self._mraw, dtype=dtype, mode="r", offset=start * self._frame_bytes, shape=shape
+        )
+        self._window_start = start
+
     def _close(self) -> None:
-        self._images = None
-        self._packed = None
+        self._window = None
