@@ -4,7 +4,7 @@
 128 x 128): frames/s end to end in this process and with a pool of 2 workers, peak
 Python memory of the parent (tracemalloc); (2) a 100,000-frame 64 x 64 MRAW measured in a
 fresh process: its peak RSS and its workers'; (3) Dask LocalCluster with 2 workers against
-1 worker on that long sequence.
+1 worker on that long sequence. (0) first: the tracker alone, frame by frame and in blocks.
 
 Run: python benchmarks/bench_batch.py [--frames 20000] [--long 100000] [--skimage 1000]
 """
@@ -121,6 +121,26 @@ def _long_run(path: str, out: Path, workers: int) -> dict[str, float]:
     return result
 
 
+def _tracker_rates(path: str, frames: int = 2048) -> tuple[float, float]:
+    """Frames/s of Tracker.update frame by frame and of update_many in blocks of 256."""
+    from rtcorr.core.tracking import Tracker
+
+    source = open_source(path)
+    images = [source.get_frame(k % len(source)).image for k in range(frames)]
+    source.close()
+    make = lambda: Tracker(images[0], [Point("p", 64, 64)], subset=50, upsample=200)  # noqa: E731
+    tracker = make()
+    start = time.perf_counter()
+    for image in images:
+        tracker.update(image)
+    single = frames / (time.perf_counter() - start)
+    tracker = make()
+    start = time.perf_counter()
+    for first in range(0, frames, 256):
+        tracker.update_many(images[first : first + 256])
+    return single, frames / (time.perf_counter() - start)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--frames", type=int, default=20_000)
@@ -133,6 +153,11 @@ def main() -> None:
         path = _mraw(folder, args.frames, 128)
         rate = _skimage(path, args.skimage, 128)
         print(f"skimage phase_cross_correlation loop (1 process): {rate:8.0f} frames/s")
+        single, many = _tracker_rates(path)
+        print(
+            f"(0) the tracker alone, frames in memory: update {single:8.0f} frames/s, "
+            f"update_many {many:8.0f} frames/s ({many / single:.1f}x)"
+        )
         print(
             f"(1) {args.frames} frames of 128x128 MRAW, one 50x50 subset, kappa=200 (target 5000)"
         )
