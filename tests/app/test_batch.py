@@ -145,3 +145,52 @@ def test_bad_input(mraw, tmp_path, capsys):
     assert _run(mraw, tmp_path / "r", workers=1, frames=5) == 0
     assert _run(mraw, tmp_path / "r", workers=1, chunk=8) == 2
     assert "differs" in capsys.readouterr().err
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return int(probe.getsockname()[1])
+
+
+def test_a_dask_cluster_of_its_own_processes(mraw, tmp_path):
+    # A scheduler and a worker started as a cluster would be, by Dask's own commands;
+    # rtcorr only gets the address.
+    import subprocess
+    import sys
+
+    from dask.distributed import Client
+
+    dask = Path(sys.executable).with_name("dask")
+    address = f"tcp://127.0.0.1:{_free_port()}"
+    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
+    scheduler = subprocess.Popen(
+        [dask, "scheduler", "--host", "127.0.0.1", "--port", address.rsplit(":", 1)[1],
+         "--no-dashboard"], **quiet,
+    )  # fmt: skip
+    worker = subprocess.Popen(
+        [dask, "worker", address, "--nthreads", "1", "--no-dashboard", "--nworkers", "2"],
+        **quiet,
+    )
+    try:
+        with Client(address, timeout=60) as client:
+            client.wait_for_workers(2, timeout=60)
+        assert _run(mraw, tmp_path / "cluster", workers=1, scheduler=address) == 0
+        assert _run(mraw, tmp_path / "w1", workers=1) == 0
+        assert _csv(tmp_path / "cluster") == _csv(tmp_path / "w1")
+    finally:
+        for process in (worker, scheduler):
+            process.terminate()
+            process.wait(timeout=30)
+
+
+def test_an_unreachable_scheduler_is_a_clear_error(mraw, tmp_path, monkeypatch):
+    import rtcorr.app.batch as batch
+    from rtcorr.core.errors import InvalidInputError
+
+    monkeypatch.setattr(batch, "_CONNECT_TIMEOUT", 1)
+    address = f"tcp://127.0.0.1:{_free_port()}"
+    with pytest.raises(InvalidInputError, match="cannot reach the Dask scheduler"):
+        measure_batch(mraw, config=CONFIG, out=tmp_path / "none", scheduler=address, progress=False)

@@ -77,6 +77,8 @@ HDF5_FILE = "results.h5"
 #: Chunks queued per worker: enough that none waits for the next while the parent
 #: writes, or while a scheduler's round trip (milliseconds for Dask) goes by.
 _IN_FLIGHT = 4
+#: Seconds to wait for a Dask scheduler to answer.
+_CONNECT_TIMEOUT = 30
 #: Rows gathered before each append to results.h5.
 _HDF5_ROWS = 8192
 
@@ -308,7 +310,7 @@ def _dask_results(
         client = Client(cluster)
     else:
         try:
-            client = Client(scheduler, timeout=30)
+            client = Client(scheduler, timeout=_CONNECT_TIMEOUT)
         except (OSError, TimeoutError, ValueError) as error:
             raise InvalidInputError(
                 f"cannot reach the Dask scheduler at {scheduler!r}: {error}"
