@@ -55,6 +55,7 @@ cancels in them.
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -262,26 +263,12 @@ class SampleBlock:
 
     def join(self, later: SampleBlock) -> SampleBlock:
         """Return this block followed by `later`, a block of the same points."""
-
-        def both(name: str) -> Any:
-            return np.concatenate([getattr(self, name), getattr(later, name)])
-
-        return SampleBlock(
-            frame=both("frame"),
-            time=both("time"),
-            points=self.points,
-            u=both("u"),
-            v=both("v"),
-            quality=both("quality"),
-            x=both("x"),
-            y=both("y"),
-            extensometers=self.extensometers,
-            dx=both("dx"),
-            dy=both("dy"),
-            extension=both("extension"),
-            strain=both("strain"),
-            unit=self.unit,
-        )
+        arrays = ("frame", "time", "u", "v", "quality", "x", "y", "dx", "dy", "extension")
+        joined: dict[str, Any] = {
+            name: np.concatenate([getattr(self, name), getattr(later, name)])
+            for name in (*arrays, "strain")
+        }
+        return dataclasses.replace(self, **joined)
 
     def values(self) -> Float:
         """Return the columns of ``results.csv`` after ``frame`` and ``time_s``, (M, C - 2).
@@ -640,27 +627,16 @@ class Tracker:
         return block.join(self._stack(samples, frame_index[redo:], frame_time[redo:]))
 
     def _stack(self, samples: list[Sample], frame: NDArray[np.int64], time: Float) -> SampleBlock:
-        points, gauges = len(self.points), len(self.extensometers)
-
-        def rows(name: str, width: int) -> Float:
-            return np.array([getattr(s, name) for s in samples]).reshape(len(samples), width)
-
-        return SampleBlock(
-            frame=frame,
-            time=time,
-            points=self._names,
-            u=rows("u", points),
-            v=rows("v", points),
-            quality=rows("quality", points),
-            x=rows("x", points),
-            y=rows("y", points),
-            extensometers=self._gauge_names,
-            dx=rows("dx", gauges),
-            dy=rows("dy", gauges),
-            extension=rows("extension", gauges),
-            strain=rows("strain", gauges),
-            unit="px" if self.scale is None else "mm",
-        )
+        widths = {"u": 1, "v": 1, "quality": 1, "x": 1, "y": 1}
+        widths |= {"dx": 0, "dy": 0, "extension": 0, "strain": 0}
+        count = len(samples)
+        columns: dict[str, Any] = {
+            name: np.array([getattr(s, name) for s in samples]).reshape(
+                count, len(self.points) if per_point else len(self.extensometers)
+            )
+            for name, per_point in widths.items()
+        }
+        return SampleBlock(frame=frame, time=time, **columns, **self._labels())
 
     def _block(
         self,
@@ -674,19 +650,25 @@ class Tracker:
         return SampleBlock(
             frame=frame,
             time=time,
-            points=self._names,
             u=corrected[:, :, 0],
             v=corrected[:, :, 1],
             quality=quality,
             x=self._position[:, 0] + raw[:, :, 0],
             y=self._position[:, 1] + raw[:, :, 1],
-            extensometers=self._gauge_names,
             dx=dx,
             dy=dy,
             extension=extension,
             strain=strain,
-            unit="px" if self.scale is None else "mm",
+            **self._labels(),
         )
+
+    def _labels(self) -> dict[str, Any]:
+        """Return the names and unit that every sample of this tracker carries."""
+        return {
+            "points": self._names,
+            "extensometers": self._gauge_names,
+            "unit": "px" if self.scale is None else "mm",
+        }
 
     def _after_block(
         self,
