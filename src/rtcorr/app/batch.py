@@ -71,8 +71,10 @@ log = logging.getLogger("rtcorr.batch")
 
 #: Frames per chunk by default: fixed boundaries, so results do not depend on workers.
 CHUNK = 256
-#: Bytes of frames held for one Tracker.update_many call: 256 frames of 256 × 256 px.
+#: Frames held for one Tracker.update_many call: at most these bytes of frames (256
+#: frames of 256 × 256 px) and these subsets, enough to spread NumPy's cost per call.
 _BLOCK_BYTES = 16 * 2**20
+_BLOCK_SUBSETS = 256
 HDF5_FILE = "results.h5"
 #: Chunks queued per worker: enough that none waits for the next while the parent
 #: writes, or while a scheduler's round trip (milliseconds for Dask) goes by.
@@ -181,7 +183,8 @@ def _measure_chunk(job: _Job, start: int, stop: int, keep_from: int) -> _Rows:
     messages: list[str] = []
     # Frames are measured in blocks (Tracker.update_many), as many as fit in the memory
     # budget; a frame that cannot be read leaves its row NaN.
-    block = max(1, min(count, _BLOCK_BYTES // max(1, reference.nbytes)))
+    subsets = len(tracker.points)
+    block = max(1, min(count, _BLOCK_BYTES // max(1, reference.nbytes), _BLOCK_SUBSETS // subsets))
     rows: list[int] = []
     images: list[NDArray[Any]] = []
 
