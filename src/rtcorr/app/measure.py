@@ -70,6 +70,14 @@ def run_measure(
         )
 
 
+def _source_options(source: str, settings: Any, fps: float | None) -> dict[str, Any]:
+    """Options for `open_source`: ``fps``, and the ``[camera]`` table for a camera."""
+    options: dict[str, Any] = {} if fps is None else {"fps": fps}
+    if source.lower().startswith("camera:") and settings.camera is not None:
+        options.update(settings.camera.options())
+    return options
+
+
 @contextmanager
 def _log_to_stderr() -> Iterator[None]:
     """Show rtcorr's log (unreadable frames, lost points) on the current standard error."""
@@ -105,7 +113,7 @@ def _measure(
                 "no points to measure: give --point NAME=X,Y (repeatable) or a --config file"
             )
         limits = Limits(frames=frames, duration=duration, rate=rate)
-        opened = open_source(source) if fps is None else open_source(source, fps=fps)
+        opened = open_source(source, **_source_options(source, settings, fps))
     except (RtcorrError, OSError) as error:
         sys.stderr.write(f"rtcorr measure: {error}\n")
         return 2
@@ -138,6 +146,10 @@ def _measure(
     results = read_results(summary.folder)
     for line in summary_lines(summary, results):
         sys.stdout.write(line + "\n")
+    if source.lower().startswith("camera:"):
+        sys.stdout.write(
+            f"dropped frames: {summary.dropped_frames} (delivered by the camera, not measured)\n"
+        )
     if options["plot"] and len(results):
         try:
             path = plot_results(results, summary.folder / "plot.png")

@@ -6,6 +6,13 @@ a limit is reached or it is asked to stop. A frame that cannot be read, or whose
 differs from the reference, becomes a row of NaN and a logged warning; the measurement
 goes on. Whatever stops it (the end, a limit, Ctrl-C, SIGTERM), the recorder is closed and
 ``meta.json`` says how it ended.
+
+From a camera that reports its chip temperature (thesis 6.1), ``results.csv`` gets a
+``temperature_c`` column after ``time_s``: the frame's own reading where the driver gives
+one per frame, else the camera's `~rtcorr.io.sources.FrameSource.status` sampled at most
+once a second (never a slow driver call per frame); ``meta.json`` gets its minimum, mean
+and maximum, the frames the camera delivered that the measurement could not keep up with
+(``dropped_frames``) and the camera's state at the end.
 """
 
 from __future__ import annotations
@@ -83,6 +90,8 @@ class SessionSummary:
         The last sample measured.
     lost : dict
         Frames in which each point was lost.
+    dropped_frames : int
+        Frames a camera delivered that the measurement could not keep up with.
     """
 
     folder: Path
@@ -92,6 +101,7 @@ class SessionSummary:
     status: str = "complete"
     last: Sample | None = None
     lost: dict[str, int] = field(default_factory=dict)
+    dropped_frames: int = 0
 
     @property
     def rate(self) -> float:
@@ -149,7 +159,7 @@ class Session:
             return iter(realtime(self.source))
         return iter(self.source)
 
-    def _meta(self, tracker: Tracker) -> dict[str, Any]:
+    def _meta(self, columns: Sequence[str]) -> dict[str, Any]:
         return {
             "config": self.config.as_dict(),
             "units": {
@@ -170,7 +180,7 @@ class Session:
                 "duration": self.limits.duration,
                 "rate": self.limits.rate,
             },
-            "columns": tracker.columns,
+            "columns": list(columns),
         }
 
     def run(self) -> SessionSummary:
@@ -190,16 +200,21 @@ class Session:
         frames = self._frames()
         reference = self._first_readable(frames)
         tracker = self.config.tracker(reference.image)  # raises for bad points, before writing
+        thermometer = _Thermometer.of(self.source, reference)
+        columns = list(tracker.columns)
+        if thermometer is not None:
+            columns.insert(columns.index("time_s") + 1, "temperature_c")
         limits = self.limits
         started = time.monotonic()
         first_time = reference.time
         last_kept = -math.inf
         summary: SessionSummary | None = None
         with ResultsRecorder(
-            self.out, tracker.columns, self._meta(tracker), save_frames=self.save_frames
+            self.out, columns, self._meta(columns), save_frames=self.save_frames
         ) as recorder:
             summary = SessionSummary(folder=recorder.folder)
             status = "complete"
+            failure: str | None = None
             try:
                 for frame in _chain(reference, frames):
                     if self._stop.is_set():
@@ -214,18 +229,35 @@ class Session:
                         if clock < last_kept + 1.0 / limits.rate - 1e-9:
                             continue
                         last_kept = clock
-                    self._measure(frame, tracker, recorder, summary)
+                    self._measure(frame, tracker, recorder, summary, thermometer)
                     if limits.frames is not None and summary.frames >= limits.frames:
                         status = "limit"
                         break
             except KeyboardInterrupt:
                 status = "interrupted"
+            except Exception as error:  # a camera that never came back, a failing disk
+                status, failure = "failed", f"{type(error).__name__}: {error}"
+                raise
             finally:
                 summary.seconds = time.monotonic() - started
                 summary.status = status
-                recorder.close(status=status)
+                summary.dropped_frames = self.source.dropped_frames
+                recorder.close(status=status, error=failure, meta=self._end(thermometer))
                 self.source.close()
         return summary
+
+    def _end(self, thermometer: _Thermometer | None) -> dict[str, Any]:
+        """Return what only the end knows: dropped frames, the camera's state, temperature."""
+        end: dict[str, Any] = {"dropped_frames": self.source.dropped_frames}
+        try:
+            state = self.source.status()
+        except Exception as error:  # a camera gone for good still gets its results closed
+            state = {"error": f"{type(error).__name__}: {error}"}
+        if state:
+            end["camera"] = state
+        if thermometer is not None:
+            end["temperature_c"] = thermometer.summary()
+        return end
 
     def _first_readable(self, frames: Iterator[Frame]) -> Frame:
         for frame in frames:
@@ -242,6 +274,7 @@ class Session:
         tracker: Tracker,
         recorder: ResultsRecorder,
         summary: SessionSummary,
+        thermometer: _Thermometer | None = None,
     ) -> None:
         image = frame.image
         problem = frame.error
@@ -249,7 +282,10 @@ class Session:
             problem = f"its size {image.shape[::-1]} differs from the reference's"
             image = None
         if image is None:
-            recorder.put(_nan_row(tracker.columns, frame))
+            row = _nan_row(tracker.columns, frame)
+            if thermometer is not None:
+                row["temperature_c"] = thermometer.read(frame)
+            recorder.put(row)
             summary.frames += 1
             summary.bad_frames += 1
             log.warning("frame %d: %s; its row is NaN", frame.index, problem or "unreadable")
@@ -259,7 +295,10 @@ class Session:
             sample = tracker.update(image, index=frame.index, time=frame.time)
         for warning in caught:
             log.warning("%s", warning.message)
-        recorder.put(sample.as_row(), image if self.save_frames else None)
+        row = sample.as_row()
+        if thermometer is not None:
+            row["temperature_c"] = thermometer.read(frame)
+        recorder.put(row, image if self.save_frames else None)
         summary.frames += 1
         summary.last = sample
         for name, u in zip(sample.points, sample.u, strict=True):
@@ -267,6 +306,66 @@ class Session:
                 summary.lost[name] = summary.lost.get(name, 0) + 1
         for listener in self.listeners:
             listener(sample)
+
+
+class _Thermometer:
+    """A source's chip temperature, per frame: the frame's reading, or sampled once a second."""
+
+    INTERVAL = 1.0
+
+    def __init__(self, source: FrameSource) -> None:
+        self.source = source
+        self.value = math.nan
+        self.sampled = -math.inf
+        self.count = 0
+        self.total = 0.0
+        self.low = math.inf
+        self.high = -math.inf
+
+    @classmethod
+    def of(cls, source: FrameSource, first: Frame) -> _Thermometer | None:
+        """Return a thermometer if the source reports a temperature with its first frame."""
+        thermometer = cls(source)
+        if not math.isfinite(thermometer.read(first)):
+            return None
+        # The first frame is read again in the loop; count it there.
+        thermometer.count, thermometer.total = 0, 0.0
+        thermometer.low, thermometer.high = math.inf, -math.inf
+        return thermometer
+
+    def read(self, frame: Frame) -> float:
+        value = _finite(frame.metadata.get("temperature_c"))
+        if math.isnan(value):
+            now = time.monotonic()
+            if now - self.sampled >= self.INTERVAL:
+                self.sampled = now
+                try:
+                    self.value = _finite(self.source.status().get("temperature_c"))
+                except Exception:  # a reconnecting camera: no reading this time
+                    self.value = math.nan
+            value = self.value
+        if math.isfinite(value):
+            self.count += 1
+            self.total += value
+            self.low, self.high = min(self.low, value), max(self.high, value)
+        return value
+
+    def summary(self) -> dict[str, Any]:
+        mean = self.total / self.count if self.count else None
+        return {
+            "min": self.low if self.count else None,
+            "mean": mean,
+            "max": self.high if self.count else None,
+            "readings": self.count,
+        }
+
+
+def _finite(value: Any) -> float:
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        return math.nan
+    return number if math.isfinite(number) else math.nan
 
 
 def _chain(first: Frame, rest: Iterator[Frame]) -> Iterator[Frame]:

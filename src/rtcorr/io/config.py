@@ -19,6 +19,10 @@ and reference point, and the tracked points and extensometers::
     a = "p1"
     b = "p2"
 
+    [camera]             # optional: settings of a camera: source (CameraSettings)
+    exposure_us = 2000.0
+    frame_rate = 100.0
+
 :func:`load_config` reads such a file, :func:`parse_point` and
 :func:`parse_extensometer` read the command line's inline options
 (``--point p1=120,200``, ``--extensometer e1=p1,p2``) and :func:`merge` lays those over a
@@ -51,6 +55,7 @@ from rtcorr.core.gauges import Extensometer, Point, Scale
 from rtcorr.core.tracking import Tracker
 
 __all__ = [
+    "CameraSettings",
     "ConfigError",
     "MeasurementConfig",
     "load_config",
@@ -71,9 +76,24 @@ _TOP_KEYS = (
     "reference_point",
     "points",
     "extensometers",
+    "camera",
 )
 _POINT_KEYS = ("name", "x", "y")
 _EXTENSOMETER_KEYS = ("name", "a", "b")
+_CAMERA_KEYS = (
+    "exposure_us",
+    "gain_db",
+    "frame_rate",
+    "roi",
+    "binning",
+    "pixel_format",
+    "auto_exposure",
+    "auto_gain",
+    "stabilisation",
+    "reconnect_timeout",
+    "cti",
+    "features",
+)
 
 
 class ConfigError(InvalidInputError):
@@ -112,6 +132,170 @@ def _check_keys(table: Mapping[str, Any], valid: tuple[str, ...], where: str) ->
 
 
 @dataclass(frozen=True)
+class CameraSettings:
+    """The ``[camera]`` table: settings applied to a ``camera:`` source, then read back.
+
+    Every value left out (None) stays as the camera has it, except the automatic
+    adjustments, which are off unless set true: automatic exposure, gain or image
+    stabilisation change the images under the subsets and ruin the correlation
+    (thesis 5.1.1).
+
+    Parameters
+    ----------
+    exposure_us : float, optional
+        Exposure time, µs, > 0.
+    gain_db : float, optional
+        Gain, dB.
+    frame_rate : float, optional
+        Frame rate, Hz, > 0.
+    roi : tuple of 4 int, optional
+        Region of interest on the sensor, ``(x, y, width, height)`` px: a smaller one
+        reads out faster.
+    binning : int, optional
+        Binning factor (both directions), ≥ 1.
+    pixel_format : str, optional
+        ``"Mono8"``, ``"Mono12"``, ``"Mono16"``... (GenICam names).
+    auto_exposure, auto_gain, stabilisation : bool, optional
+        Automatic adjustments, all False by default.
+    reconnect_timeout : float, optional
+        Seconds to wait for a lost camera before the measurement fails (default 30).
+    cti : str, optional
+        GenTL producer (``.cti``) for ``camera:genicam``.
+    features : dict, optional
+        Other GenICam features by name (``[camera.features]``), set last, as given.
+
+    Raises
+    ------
+    ConfigError
+        For a value of the wrong type or out of range.
+    """
+
+    exposure_us: float | None = None
+    gain_db: float | None = None
+    frame_rate: float | None = None
+    roi: tuple[int, int, int, int] | None = None
+    binning: int | None = None
+    pixel_format: str | None = None
+    auto_exposure: bool = False
+    auto_gain: bool = False
+    stabilisation: bool = False
+    reconnect_timeout: float | None = None
+    cti: str | None = None
+    features: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        where = "camera."
+        for key in ("exposure_us", "frame_rate", "reconnect_timeout"):
+            value = getattr(self, key)
+            if value is None:
+                continue
+            if not _is_number(value) or not math.isfinite(value) or not value > 0:
+                raise ConfigError(f"{where}{key} must be a number > 0, got {value!r}")
+            object.__setattr__(self, key, float(value))
+        if self.gain_db is not None:
+            if not _is_number(self.gain_db) or not math.isfinite(self.gain_db):
+                raise ConfigError(f"{where}gain_db must be a number (dB), got {self.gain_db!r}")
+            object.__setattr__(self, "gain_db", float(self.gain_db))
+        if self.roi is not None:
+            roi = self.roi
+            if (
+                not isinstance(roi, list | tuple)
+                or len(roi) != 4
+                or not all(isinstance(v, int) and not isinstance(v, bool) for v in roi)
+                or min(roi[0], roi[1]) < 0
+                or min(roi[2], roi[3]) < 1
+            ):
+                raise ConfigError(
+                    f"{where}roi must be [x, y, width, height], integers in px with x, y ≥ 0 "
+                    f"and width, height ≥ 1, got {roi!r}"
+                )
+            object.__setattr__(self, "roi", tuple(roi))
+        if self.binning is not None and (
+            not isinstance(self.binning, int) or isinstance(self.binning, bool) or self.binning < 1
+        ):
+            raise ConfigError(f"{where}binning must be an integer ≥ 1, got {self.binning!r}")
+        for key in ("pixel_format", "cti"):
+            value = getattr(self, key)
+            if value is not None and (not isinstance(value, str) or not value):
+                raise ConfigError(f"{where}{key} must be a string, got {value!r} ({_kind(value)})")
+        for key in ("auto_exposure", "auto_gain", "stabilisation"):
+            value = getattr(self, key)
+            if not isinstance(value, bool):
+                raise ConfigError(
+                    f"{where}{key} must be true or false, got {value!r} ({_kind(value)})"
+                )
+        if not isinstance(self.features, Mapping):
+            raise ConfigError(
+                f"{where}features must be a table of feature names and values, got "
+                f"{_kind(self.features)}"
+            )
+        for name, value in self.features.items():
+            if not isinstance(value, bool | int | float | str):
+                raise ConfigError(
+                    f"{where}features.{name} must be a string, number or boolean, got "
+                    f"{value!r} ({_kind(value)})"
+                )
+        object.__setattr__(self, "features", dict(self.features))
+
+    def as_dict(self) -> dict[str, Any]:
+        """Return the settings with the keys of the ``[camera]`` table, unset ones left out.
+
+        Returns
+        -------
+        dict
+            The automatic adjustments always; the other keys when set.
+        """
+        data: dict[str, Any] = {}
+        for key in _CAMERA_KEYS:
+            value = getattr(self, key)
+            if key in ("auto_exposure", "auto_gain", "stabilisation"):
+                data[key] = value
+            elif key == "roi" and value is not None:
+                data[key] = list(value)
+            elif key == "features":
+                if value:
+                    data[key] = dict(value)
+            elif value is not None:
+                data[key] = value
+        return data
+
+    def options(self) -> dict[str, Any]:
+        """Return the keyword options to open a camera source with (`open_source`).
+
+        Only what was set: the sources' own defaults already switch every automatic
+        adjustment off, and a source that does not take a setting refuses it by name.
+
+        Returns
+        -------
+        dict
+            E.g. ``{"exposure_us": 2000.0, "frame_rate": 100.0}``.
+        """
+        data = self.as_dict()
+        for key in ("auto_exposure", "auto_gain", "stabilisation"):
+            if not data[key]:
+                del data[key]
+        return data
+
+
+def _camera_from(value: Any) -> CameraSettings | None:
+    if value is None:
+        return None
+    if not isinstance(value, dict):
+        raise ConfigError(f"camera must be a table ([camera]), got {_kind(value)}")
+    _check_keys(value, _CAMERA_KEYS, "[camera]: ")
+    features = value.get("features", {})
+    if not isinstance(features, dict):
+        raise ConfigError(
+            f"camera.features must be a table ([camera.features]), got {_kind(features)}"
+        )
+    options = {key: value[key] for key in _CAMERA_KEYS if key in value}
+    roi = options.get("roi")
+    if isinstance(roi, list):
+        options["roi"] = tuple(roi)
+    return CameraSettings(**options)
+
+
+@dataclass(frozen=True)
 class MeasurementConfig:
     """What to measure: subsets, upsampling, mode, scale, points and extensometers.
 
@@ -135,6 +319,8 @@ class MeasurementConfig:
         given on the command line.
     extensometers : tuple of Extensometer, optional
         Extensometers between named points, with unique names.
+    camera : CameraSettings, optional
+        The ``[camera]`` table, for ``camera:`` sources.
 
     Raises
     ------
@@ -149,8 +335,11 @@ class MeasurementConfig:
     reference_point: str | None = None
     points: tuple[Point, ...] = field(default=())
     extensometers: tuple[Extensometer, ...] = field(default=())
+    camera: CameraSettings | None = None
 
     def __post_init__(self) -> None:
+        if self.camera is not None and not isinstance(self.camera, CameraSettings):
+            raise ConfigError(f"camera must be CameraSettings, got {self.camera!r}")
         if not isinstance(self.subset, int) or isinstance(self.subset, bool):
             raise ConfigError(
                 f"subset must be an integer ≥ {MIN_SUBSET} (px), got {self.subset!r} "
@@ -224,8 +413,8 @@ class MeasurementConfig:
         -------
         dict
             ``subset``, ``upsample``, ``mode``, ``px_per_mm`` and ``reference_point``
-            when set, ``points`` (list of ``{name, x, y}``) and ``extensometers`` (list of
-            ``{name, a, b}``).
+            when set, ``points`` (list of ``{name, x, y}``), ``extensometers`` (list of
+            ``{name, a, b}``) and ``camera`` (the ``[camera]`` table) when set.
         """
         data: dict[str, Any] = {
             "subset": self.subset,
@@ -238,6 +427,8 @@ class MeasurementConfig:
             data["reference_point"] = self.reference_point
         data["points"] = [{"name": p.name, "x": p.x, "y": p.y} for p in self.points]
         data["extensometers"] = [{"name": e.name, "a": e.a, "b": e.b} for e in self.extensometers]
+        if self.camera is not None:
+            data["camera"] = self.camera.as_dict()
         return data
 
     def tracker(self, reference: Any) -> Tracker:
@@ -274,17 +465,35 @@ class MeasurementConfig:
         """
         data = self.as_dict()
         lines = [f"{key} = {_toml_value(data[key])}" for key in _TOP_KEYS[:5] if key in data]
-        lines += [f"{key} = []" for key in _TOP_KEYS[5:] if not data[key]]
+        lines += [f"{key} = []" for key in _TOP_KEYS[5:7] if not data[key]]
         for point in data["points"]:
             lines += ["", "[[points]]"]
             lines += [f"{key} = {_toml_value(point[key])}" for key in _POINT_KEYS]
         for gauge in data["extensometers"]:
             lines += ["", "[[extensometers]]"]
             lines += [f"{key} = {_toml_value(gauge[key])}" for key in _EXTENSOMETER_KEYS]
+        camera = dict(data.get("camera", {}))
+        if "camera" in data:
+            features = camera.pop("features", {})
+            lines += ["", "[camera]"]
+            lines += [f"{key} = {_toml_value(value)}" for key, value in camera.items()]
+            if features:
+                lines += ["", "[camera.features]"]
+                lines += [f"{_toml_key(k)} = {_toml_value(v)}" for k, v in features.items()]
         return "\n".join(lines) + "\n"
 
 
+def _toml_key(key: str) -> str:
+    if key and all(c.isascii() and (c.isalnum() or c in "_-") for c in key):
+        return key
+    return _toml_value(key)
+
+
 def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
     if isinstance(value, str):
         escaped = []
         for char in value:
@@ -370,6 +579,7 @@ def _from_dict(data: Mapping[str, Any]) -> MeasurementConfig:
         reference_point=reference,
         points=tuple(points),
         extensometers=tuple(extensometers),
+        camera=_camera_from(data.get("camera")),
     )
 
 
@@ -505,6 +715,7 @@ def merge(
     reference_point: str | None = None,
     points: Iterable[Point] = (),
     extensometers: Iterable[Extensometer] = (),
+    camera: CameraSettings | None = None,
 ) -> MeasurementConfig:
     """Lay inline options over a configuration (from a file, or the defaults).
 
@@ -521,6 +732,8 @@ def merge(
         Points to add (for example from :func:`parse_point`).
     extensometers : iterable of Extensometer, optional
         Extensometers to add; they may name points of the file or of ``points``.
+    camera : CameraSettings, optional
+        Replaces the configuration's ``[camera]`` table when given.
 
     Returns
     -------
@@ -543,6 +756,7 @@ def merge(
             reference_point=base.reference_point if reference_point is None else reference_point,
             points=(*base.points, *points),
             extensometers=(*base.extensometers, *extensometers),
+            camera=base.camera if camera is None else camera,
         )
     except ConfigError as error:
         source = "config file and inline options" if config is not None else "inline options"

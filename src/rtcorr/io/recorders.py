@@ -599,7 +599,13 @@ class ResultsRecorder:
         if not self._closed:
             self._syncer.sync()
 
-    def close(self, status: str = "complete", *, error: str | None = None) -> None:
+    def close(
+        self,
+        status: str = "complete",
+        *,
+        error: str | None = None,
+        meta: Mapping[str, Any] | None = None,
+    ) -> None:
         """Make everything durable and record the end in ``meta.json``.
 
         Closing twice does nothing.
@@ -611,6 +617,9 @@ class ResultsRecorder:
             ``"interrupted"``, ``"failed"``, ...
         error : str, optional
             What went wrong, recorded as ``meta.json``'s ``error``.
+        meta : mapping, optional
+            Facts known only at the end (dropped frames, a temperature summary), added
+            to ``meta.json``.
         """
         if self._closed:
             return
@@ -624,6 +633,8 @@ class ResultsRecorder:
             self._syncer.sync()
         finally:
             self._file.close()
+        if meta is not None:
+            self._meta.update(_jsonable(dict(meta), "meta"))
         self._meta.update(finished=_now(), frames=self.rows, status=status)
         if error is not None:
             self._meta["error"] = str(error)

@@ -51,7 +51,18 @@ def test_public_names() -> None:
 
 def test_formats_declare_what_they_read() -> None:
     names = [cls.format_name for cls in FORMATS]
-    assert names == ["synthetic", "opencv", "photron", "cine", "tiff", "video", "images"]
+    assert names == [
+        "synthetic",
+        "opencv",
+        "pylon",
+        "genicam",
+        "picamera2",
+        "photron",
+        "cine",
+        "tiff",
+        "video",
+        "images",
+    ]
     for cls in FORMATS:
         assert cls.extensions or cls.schemes
         assert all(e.startswith(".") and e == e.lower() for e in cls.extensions)
@@ -100,8 +111,12 @@ def test_glob_that_matches_nothing(tmp_path: Path) -> None:
 
 
 def test_other_camera_driver_is_declined() -> None:
-    with pytest.raises(UnsupportedSourceError, match="camera driver 'pylon' is not 'opencv'"):
-        open_source("camera:pylon:0")
+    with pytest.raises(UnsupportedSourceError) as info:
+        open_source("camera:sony:0")
+    message = str(info.value)
+    assert "camera driver 'sony' is not 'opencv'" in message
+    assert "not a camera:pylon[:<serial>] URI" in message
+    assert "not a camera:genicam[:<serial or index>] URI" in message
 
 
 def test_empty_and_wrong_type_sources() -> None:

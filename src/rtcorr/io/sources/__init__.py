@@ -10,6 +10,11 @@ synthetic              ``synthetic:[?...]`` (the simulated         rtcorr.core
 (`SyntheticSource`)    specimen; grammar in `.synthetic`)
 opencv                 ``camera:opencv[:<index|URL|path>]``        opencv-python-headless
 (`OpenCVCamera`)
+pylon (`PylonCamera`)  ``camera:pylon[:<serial>]`` (Basler)        pypylon
+genicam                ``camera:genicam[:<serial|index>]`` (any    harvesters, genicam
+(`GenICamCamera`)      GenICam camera, with its GenTL producer)
+picamera2 (`PiCamera`) ``camera:picamera2[:<index>]`` (Raspberry   picamera2
+                       Pi)
 photron (`Photron`)    ``.cih``/``.cihx`` + ``.mraw``              pyMRAW
 cine (`Cine`)          Phantom ``.cine``                           pims
 tiff (`TiffStack`)     a ``.tif``/``.tiff`` file (multi-page)      tifffile
@@ -24,14 +29,21 @@ live camera.
 
 Each format imports its library only when it is used, so ``import rtcorr.io.sources`` is
 light; a missing library raises `MissingDependencyError` naming the extra to install
-(``pip install 'rtcorr[io]'``).
+(``pip install 'rtcorr[io]'``, ``'rtcorr[pylon]'``, ``'rtcorr[genicam]'``, ``'rtcorr[pi]'``).
+The cameras grab in a thread of their own, count the frames the measurement could not
+keep up with (`FrameSource.dropped_frames`) and reconnect a camera that was lost;
+`~rtcorr.io.sources.cameras.list_cameras` lists what every camera driver sees.
 """
 
 from __future__ import annotations
 
 from rtcorr.io.sources._base import Frame, FrameSequence, FrameSource, SequenceView
+from rtcorr.io.sources._features import CameraSettingError
 from rtcorr.io.sources._registry import FORMATS, open_source, realtime
+from rtcorr.io.sources.camera_genicam import GenICamCamera
 from rtcorr.io.sources.camera_opencv import OpenCVCamera
+from rtcorr.io.sources.camera_picamera2 import PiCamera
+from rtcorr.io.sources.camera_pylon import PylonCamera
 from rtcorr.io.sources.cine import Cine
 from rtcorr.io.sources.errors import (
     LossyFormatWarning,
@@ -50,15 +62,19 @@ from rtcorr.io.sources.video import Video
 
 __all__ = [
     "FORMATS",
+    "CameraSettingError",
     "Cine",
     "Frame",
     "FrameSequence",
     "FrameSource",
+    "GenICamCamera",
     "ImageFolder",
     "LossyFormatWarning",
     "MissingDependencyError",
     "OpenCVCamera",
     "Photron",
+    "PiCamera",
+    "PylonCamera",
     "SequenceView",
     "SourceClosedError",
     "SourceError",

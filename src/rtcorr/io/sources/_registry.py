@@ -13,7 +13,10 @@ from typing import Any
 
 from rtcorr.core.errors import InvalidInputError
 from rtcorr.io.sources._base import Frame, FrameSource, describe_exception, fspath
+from rtcorr.io.sources.camera_genicam import GenICamCamera
 from rtcorr.io.sources.camera_opencv import OpenCVCamera
+from rtcorr.io.sources.camera_picamera2 import PiCamera
+from rtcorr.io.sources.camera_pylon import PylonCamera
 from rtcorr.io.sources.cine import Cine
 from rtcorr.io.sources.errors import SourceNotFoundError, UnsupportedSourceError
 from rtcorr.io.sources.images import ImageFolder, is_glob
@@ -29,6 +32,9 @@ __all__ = ["FORMATS", "open_source", "realtime"]
 FORMATS: tuple[type[FrameSource], ...] = (
     SyntheticSource,
     OpenCVCamera,
+    PylonCamera,
+    GenICamCamera,
+    PiCamera,
     Photron,
     Cine,
     TiffStack,
@@ -65,10 +71,12 @@ def open_source(source: str | os.PathLike[str], **options: Any) -> FrameSource:
     ----------
     source : str or path-like
         A folder or glob pattern of images, a TIFF stack, a video file, a Photron
-        ``.cih``/``.cihx``, a Phantom ``.cine``, a ``synthetic:`` URI or
-        ``camera:opencv[:<index|URL|path>]``.
+        ``.cih``/``.cihx``, a Phantom ``.cine``, a ``synthetic:`` URI,
+        ``camera:opencv[:<index|URL|path>]``, ``camera:pylon[:<serial>]``,
+        ``camera:genicam[:<serial|index>]`` or ``camera:picamera2[:<index>]``.
     **options
-        Options of the chosen format, e.g. ``fps=100`` for images or TIFF stacks.
+        Options of the chosen format, e.g. ``fps=100`` for images or TIFF stacks, or a
+        camera's settings (``exposure_us=2000``, ``frame_rate=100``, ...).
 
     Returns
     -------
