@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install demo test lint bench clean
+.PHONY: install demo demo-terminal test lint bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -13,7 +13,10 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)  ## create .venv with the package and all its extras
 
-demo: install  ## measure the simulated specimen in harmonic motion, next to the truth
+demo: install  ## the live app in the browser on the simulated specimen (rtcorr gui)
+	$(BIN)/rtcorr gui
+
+demo-terminal: install  ## measure the simulated specimen in harmonic motion, next to the truth
 	$(BIN)/rtcorr demo
 
 lint: install  ## ruff (with numpydoc docstrings), strict mypy on the core, import layers
@@ -32,6 +35,7 @@ bench: install  ## speed and accuracy against scikit-image, in the same run
 	$(BIN)/python benchmarks/bench_stretch.py
 	$(BIN)/python benchmarks/bench_field.py
 	$(BIN)/python benchmarks/bench_batch.py
+	$(BIN)/python benchmarks/bench_gui.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache .hypothesis .import_linter_cache

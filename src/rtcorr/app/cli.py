@@ -81,7 +81,9 @@ if typer is not None:
         source: str = typer.Argument(
             ...,
             help="Frames: a folder or glob of images, a TIFF stack, a video, a Photron "
-            ".cih/.cihx, a Phantom .cine, 'synthetic:?...' or 'camera:opencv:<index|URL>'.",
+            ".cih/.cihx, a Phantom .cine, 'synthetic:?...', 'camera:opencv:<index|URL>', "
+            "'camera:pylon[:serial]', 'camera:genicam[:serial|index]' or "
+            "'camera:picamera2[:index]' (settings from the config's [camera] table).",
         ),
         config: Path | None = typer.Option(
             None, "--config", "-c", help="Measurement config, TOML (see DESIGN.md)."
@@ -458,6 +460,65 @@ if typer is not None:
                 frames=frames,
             )
         )
+
+    @app.command()
+    def gui(
+        source: str | None = typer.Argument(
+            None, help="A camera or a recording (as for measure); default: the simulated specimen."
+        ),
+        port: int = typer.Option(8765, help="Port to listen on; 0 takes any free port."),
+        host: str = typer.Option(
+            "127.0.0.1", help="Address to listen on; any but the loopback requires a token."
+        ),
+        token: str | None = typer.Option(
+            None, help="Token every request must carry (made and printed off the loopback)."
+        ),
+        browser: bool = typer.Option(True, help="Open the page in the default browser."),
+        out: Path = typer.Option(
+            Path("rtcorr-data"), "--out", "-o", help="Where projects and measurements go."
+        ),
+        project: str = typer.Option("default", help="The project to start in."),
+        config: Path | None = typer.Option(
+            None, "--config", "-c", help="A measurement config (TOML) to start with."
+        ),
+    ) -> None:
+        """Run the live measurement app in the browser: place gauges, START, watch, STOP."""
+        from rtcorr.app.web.launch import run_gui
+
+        raise typer.Exit(
+            run_gui(
+                source,
+                host=host,
+                port=port,
+                token=token,
+                open_browser=browser,
+                out=out,
+                project=project,
+                config=config,
+            )
+        )
+
+    @app.command()
+    def cameras(
+        driver: list[str] = typer.Option(
+            [], "--driver", "-d", help="Ask only this driver: pylon, genicam, picamera2, opencv."
+        ),
+        cti: str | None = typer.Option(
+            None, help="GenTL producer (.cti) for GenICam cameras (else RTCORR_GENTL_CTI)."
+        ),
+        json_output: bool = typer.Option(False, "--json", help="Print JSON."),
+    ) -> None:
+        """List every camera each installed driver can see: model, serial, sensor, format."""
+        from rtcorr.app.cameras import run_cameras
+        from rtcorr.core.errors import RtcorrError
+
+        try:
+            lines = run_cameras(drivers=driver, cti=cti, as_json=json_output)
+        except (RtcorrError, ValueError) as error:
+            typer.echo(f"rtcorr cameras: {error}", err=True)
+            raise typer.Exit(2) from error
+        for line in lines:
+            typer.echo(line)
 
     @app.command()
     def version() -> None:

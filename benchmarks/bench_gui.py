@@ -1,0 +1,214 @@
+"""The cost of the browser app to a measurement, and START → first plotted point.
+
+Run: ``.venv/bin/python benchmarks/bench_gui.py`` (part of ``make bench``; needs the web
+extra, Playwright and Debian's ``/usr/bin/chromium``).
+
+1. Measurement rate: the same source and settings measured (a) by a bare
+   :class:`rtcorr.app.session.Session`, as ``rtcorr measure`` does, and (b) through the
+   web app: its acquisition thread, the feed, the session, the uvicorn server in the same
+   process and a real page open in headless Chromium, which draws the live view (15
+   frames/s) and the live plots all along. The source is 640 × 480 px frames of the
+   simulated specimen held in memory (a camera that costs nothing), one extensometer and
+   one point (3 subsets), N = 64, κ = 100, written to ``results.csv`` as always. Bare and
+   app runs alternate, three of each, and the medians are compared: on a shared machine
+   the load drifts. The app with no page open is measured too: what remains of the cost
+   with a page is the browser's own CPU time (some 0.15 to 0.35 of a core for the live
+   view and the plots), which a machine with a core to spare does not feel.
+   Target: the app costs at most 10 %.
+2. Latency: from the click on START to the first point drawn on the plots, measured in
+   the page (``performance.now()``), on the live simulated specimen at 25 frames/s.
+   Target: under 1 s.
+"""
+
+from __future__ import annotations
+
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from rtcorr.app.session import Session
+from rtcorr.app.web.controller import Controller
+from rtcorr.app.web.server import LiveServer
+from rtcorr.core.synthetic import Harmonic, Specimen
+from rtcorr.io.config import merge, parse_extensometer, parse_point
+from rtcorr.io.sources import Frame, FrameSequence
+
+FRAMES = 3000
+ROUNDS = 3
+SHAPE = (480, 640)
+CHROMIUM = "/usr/bin/chromium"
+ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+
+
+class MemorySequence(FrameSequence):
+    """Frames held in memory, cycled to any length: a camera with no cost of its own."""
+
+    format_name = "memory"
+
+    def __init__(self, images: list[np.ndarray], length: int, fps: float) -> None:
+        self._images = images
+        self._length = length
+        self._source = "memory"
+        self._shape = images[0].shape
+        self._dtype = images[0].dtype
+        self._frame_rate = fps
+        self._bit_depth = 8
+        self._extra = {}
+
+    @classmethod
+    def probe(cls, source: str) -> str | None:
+        """Decline every path: this source is only made in memory."""
+        return "only made in memory"
+
+    def __len__(self) -> int:
+        return self._length
+
+    def _read(self, index: int) -> Frame:
+        image = self._images[index % len(self._images)]
+        return Frame(index=index, time=index / self._frame_rate, image=image)
+
+
+def _images() -> list[np.ndarray]:
+    specimen = Specimen(SHAPE, motions=[Harmonic(amplitude_v=2.0, frequency=2.0)], fps=100.0)
+    images = [specimen.frame(k) for k in range(13)]
+    return images + images[-2:0:-1]
+
+
+CONFIG = merge(
+    None,
+    points=[parse_point("p1=180,240"), parse_point("p2=460,240"), parse_point("p3=320,140")],
+    extensometers=[parse_extensometer("e1=p1,p2")],
+)
+
+
+def bare(images: list[np.ndarray], out: Path) -> float:
+    session = Session(MemorySequence(images, FRAMES, 100.0), CONFIG, out)
+    return session.run().rate
+
+
+def without_page(images: list[np.ndarray], out: Path) -> float:
+    controller = Controller(MemorySequence(images, FRAMES, 100.0), out=out)
+    with controller, LiveServer(controller, port=0):
+        controller.load_config(CONFIG)
+        controller.start_measurement()
+        while controller.measuring:
+            time.sleep(0.05)
+        status = controller.measurement_status()
+        return status["frames"] / status["elapsed_s"]
+
+
+def with_page(images: list[np.ndarray], out: Path, playwright) -> tuple[float, int]:
+    controller = Controller(MemorySequence(images, FRAMES, 100.0), out=out)
+    browser = playwright.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+    try:
+        with controller, LiveServer(controller, port=0) as server:
+            controller.load_config(CONFIG)
+            page = browser.new_page(viewport={"width": 1400, "height": 950})
+            page.goto(server.url)
+            page.wait_for_selector("[data-testid=live-view][data-frame]", state="attached")
+            time.sleep(1.0)  # the page settles: plots drawn, previews flowing
+            page.click("[data-testid=start]")
+            page.wait_for_function("document.body.dataset.plotted === 'true'", timeout=30_000)
+            while controller.measuring:
+                time.sleep(0.05)
+            status = controller.measurement_status()
+            plotted = page.evaluate("document.getElementById('plot-points').data[0].x.length")
+            return status["frames"] / status["elapsed_s"], plotted
+    finally:
+        browser.close()
+
+
+def latency(out: Path, playwright, trials: int = 5) -> list[float]:
+    source = "synthetic:?motion=harmonic&amplitude_v=3&frequency=1&size=640x480&fps=25"
+    browser = playwright.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+    times = []
+    try:
+        with Controller(source, out=out) as controller, LiveServer(controller, port=0) as server:
+            controller.load_config(CONFIG)
+            page = browser.new_page(viewport={"width": 1400, "height": 950})
+            page.goto(server.url)
+            page.wait_for_selector("[data-testid=live-view][data-frame]", state="attached")
+            time.sleep(1.0)
+            for _ in range(trials):
+                page.click("[data-testid=start]")
+                page.wait_for_function("document.body.dataset.firstPlotMs !== undefined")
+                times.append(float(page.get_attribute("body", "data-first-plot-ms")))
+                time.sleep(0.5)
+                page.click("[data-testid=stop]")
+                page.wait_for_function(
+                    "document.querySelector('[data-testid=state]').textContent.startsWith('idle')"
+                )
+                time.sleep(0.3)
+    finally:
+        browser.close()
+    return times
+
+
+def main() -> int:
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        print("needs Playwright (the test extra) and Debian's chromium", file=sys.stderr)
+        return 1
+    images = _images()
+    print(
+        f"1. {FRAMES} frames of 640 × 480 px from memory, 1 extensometer + 1 point "
+        "(3 subsets), N = 64, κ = 100, recorded"
+    )
+    with tempfile.TemporaryDirectory() as folder:
+        tmp = Path(folder)
+        playwright = sync_playwright().start()
+        try:
+            # Interleaved rounds, medians: the machine is shared, its load drifts.
+            bare_rates, app_rates, alone_rates, plotted = [bare(images, tmp / "bare")], [], [], 0
+            for _ in range(ROUNDS):
+                rate, plotted = with_page(images, tmp / "gui", playwright)
+                app_rates.append(rate)
+                alone_rates.append(without_page(images, tmp / "alone"))
+                bare_rates.append(bare(images, tmp / "bare"))
+            times = latency(tmp / "latency", playwright)
+        finally:
+            playwright.stop()
+    reference, app = statistics.median(bare_rates), statistics.median(app_rates)
+    print(
+        f"   bare Session (as measure):       median {reference:7.1f} frames/s  "
+        f"({', '.join(f'{r:.0f}' for r in bare_rates)})"
+    )
+    print(
+        f"   web app with a page open:        median {app:7.1f} frames/s  "
+        f"({', '.join(f'{r:.0f}' for r in app_rates)})"
+    )
+    alone = statistics.median(alone_rates)
+    print(
+        f"   web app, no page open:           median {alone:7.1f} frames/s  "
+        f"({', '.join(f'{r:.0f}' for r in alone_rates)})"
+    )
+    print(
+        f"   app / bare: {app / reference:.3f} (cost {100 * (1 - app / reference):+.1f} %); "
+        f"target: cost ≤ 10 %; the page plotted {plotted} points per trace; load average "
+        f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} cores"
+    )
+    print("2. START → first plotted point, in the page, live specimen at 25 frames/s")
+    print(
+        f"   median {statistics.median(times):.0f} ms, max {max(times):.0f} ms over "
+        f"{len(times)} starts ({', '.join(f'{t:.0f}' for t in times)}); target < 1000 ms"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,699 @@
+"""The HTTP and WebSocket face of the live measurement app: `create_app`, `serve`.
+
+Everything the page does goes through the REST API below (OpenAPI at
+``/openapi.json``) and one WebSocket, so a script can drive a
+measurement without the page. A refused request gets a 4xx answer whose ``detail`` says
+what was wrong: 404 for an unknown id, 409 when the state forbids it (starting twice,
+editing while measuring), 422 for a bad value, 401 without the token.
+
+WebSocket ``/ws``
+    The server pushes, to each page, binary preview frames (at most `PREVIEW_RATE` a
+    second and only when the frame changed: `~rtcorr.app.web.controller.PREVIEW_HEADER`
+    then 8-bit pixels) and, `STATUS_RATE` times a second, two JSON messages:
+    ``{"type": "status", "version", "source", "measurement", "focus"}`` and
+    ``{"type": "samples", "reset", ...}`` with the samples measured since the last one
+    (`Controller.samples`; ``reset`` is true for a new measurement, whose history comes
+    first). The page sends ``{"type": "view", "x0", "y0", "x1", "y1", "width",
+    "height"}`` to choose the region of the frame it shows and the size of its canvas.
+
+Authentication
+    Bound to 127.0.0.1, no token is needed unless one is given. With a token, every
+    request and the WebSocket must carry it: ``Authorization: Bearer TOKEN``, or
+    ``?token=TOKEN`` once (the answer sets a cookie that carries it from then on).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import hmac
+import json
+import logging
+import socket
+import threading
+from collections.abc import Awaitable, Callable, MutableMapping
+from http.cookies import SimpleCookie
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal
+from urllib.parse import parse_qs
+
+try:
+    from fastapi import FastAPI, Request, WebSocket, WebSocketDisconnect
+    from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse, Response
+    from fastapi.staticfiles import StaticFiles
+    from pydantic import BaseModel, Field
+except ImportError as error:  # pragma: no cover - depends on the environment
+    raise ImportError(
+        "rtcorr gui needs FastAPI and uvicorn: install the 'web' extra, pip install 'rtcorr[web]'"
+    ) from error
+
+from rtcorr.app.web.controller import Controller, GuiError, InvalidRequestError, View
+from rtcorr.core.errors import RtcorrError
+
+__all__ = [
+    "COOKIE",
+    "PREVIEW_RATE",
+    "STATUS_RATE",
+    "LiveServer",
+    "create_app",
+    "is_loopback",
+    "serve",
+]
+
+log = logging.getLogger("rtcorr.gui")
+
+STATIC = Path(__file__).parent / "static"
+#: Most preview frames a second per page.
+PREVIEW_RATE = 15.0
+#: Status and sample messages a second per page.
+STATUS_RATE = 5.0
+#: The cookie that carries the token after ``?token=``.
+COOKIE = "rtcorr_token"
+#: Samples sent to a page that connects during a measurement.
+HISTORY = 2000
+
+Scope = MutableMapping[str, Any]
+Message = MutableMapping[str, Any]
+Receive = Callable[[], Awaitable[Message]]
+Send = Callable[[Message], Awaitable[None]]
+App = Callable[[Scope, Receive, Send], Awaitable[None]]
+
+
+# -- request bodies -------------------------------------------------------------------
+
+
+class XY(BaseModel):
+    """A position on the frame, px (x: column, y: row)."""
+
+    x: float
+    y: float
+
+
+class PointIn(BaseModel):
+    """A point to place."""
+
+    x: float = Field(description="Column, px.")
+    y: float = Field(description="Row, px.")
+    name: str | None = Field(None, description="Its name in results.csv; p1, p2... by default.")
+
+
+class PointPatch(BaseModel):
+    """Changes to a point; what is left out is kept."""
+
+    name: str | None = None
+    x: float | None = None
+    y: float | None = None
+
+
+class ExtensometerIn(BaseModel):
+    """An extensometer to place: each end a point id, or a position for a new point."""
+
+    a: str | XY
+    b: str | XY
+    name: str | None = Field(None, description="e1, e2... by default.")
+
+
+class ExtensometerPatch(BaseModel):
+    """A new name for an extensometer."""
+
+    name: str
+
+
+class ReferenceIn(BaseModel):
+    """The point on a stationary background, or null for none."""
+
+    point: str | None
+
+
+class ScaleIn(BaseModel):
+    """The scale: two points and their known distance (thesis "Get scale"), or px/mm as is.
+
+    Give ``a``, ``b`` and ``length_mm``, or ``px_per_mm``; give nothing to remove it.
+    """
+
+    a: XY | None = None
+    b: XY | None = None
+    length_mm: float | None = None
+    px_per_mm: float | None = None
+
+
+class SettingsPatch(BaseModel):
+    """Settings to change; what is left out is kept. ``rate: null`` measures every frame."""
+
+    subset: int | None = Field(None, description="N, px (≥ 8).")
+    upsample: int | None = Field(None, description="κ (≥ 1): results on a 1/κ px grid.")
+    mode: Literal["small", "large"] | None = None
+    rate: float | None = Field(None, description="Sampling rate, Hz; null: every frame.")
+    save_frames: bool | None = None
+    project: str | None = None
+
+
+class FocusIn(BaseModel):
+    """The focus meter's region [x0, y0, x1, y1] px, or null for the whole frame."""
+
+    roi: list[float] | None
+
+
+# -- the token guard ------------------------------------------------------------------
+
+
+class TokenGuard:
+    """ASGI middleware: refuse every request and WebSocket that lacks the token.
+
+    Parameters
+    ----------
+    app : ASGI app
+        The app guarded.
+    token : str
+        The token: ``Authorization: Bearer``, ``?token=`` (then a cookie) or the cookie.
+    """
+
+    def __init__(self, app: App, token: str) -> None:
+        self.app = app
+        self.token = token
+
+    def _given(self, scope: Scope) -> tuple[str | None, bool]:
+        headers = {key.lower(): value for key, value in scope.get("headers", [])}
+        auth = headers.get(b"authorization", b"").decode("latin-1")
+        if auth.lower().startswith("bearer "):
+            return auth[7:].strip(), False
+        query = parse_qs(scope.get("query_string", b"").decode("latin-1"))
+        if "token" in query:
+            return query["token"][0], True
+        cookie = SimpleCookie()
+        with contextlib.suppress(Exception):
+            cookie.load(headers.get(b"cookie", b"").decode("latin-1"))
+        if COOKIE in cookie:
+            return cookie[COOKIE].value, False
+        return None, False
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        """Pass the request on with the right token, refuse it otherwise."""
+        if scope["type"] not in ("http", "websocket"):
+            await self.app(scope, receive, send)
+            return
+        given, from_query = self._given(scope)
+        if given is None or not hmac.compare_digest(given.encode(), self.token.encode()):
+            why = "a token is required" if given is None else "the token is wrong"
+            if scope["type"] == "websocket":
+                await send({"type": "websocket.close", "code": 1008, "reason": why})
+                return
+            body = json.dumps(
+                {
+                    "detail": f"{why}: send 'Authorization: Bearer TOKEN' or open the page "
+                    "with ?token=TOKEN (the token rtcorr gui printed at start)"
+                }
+            ).encode()
+            await send(
+                {
+                    "type": "http.response.start",
+                    "status": 401,
+                    "headers": [
+                        (b"content-type", b"application/json"),
+                        (b"www-authenticate", b"Bearer"),
+                        (b"content-length", str(len(body)).encode()),
+                    ],
+                }
+            )
+            await send({"type": "http.response.body", "body": body})
+            return
+        if not (from_query and scope["type"] == "http"):
+            await self.app(scope, receive, send)
+            return
+
+        async def send_with_cookie(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                cookie = f"{COOKIE}={self.token}; Path=/; HttpOnly; SameSite=Strict"
+                message["headers"] = [*message.get("headers", []), (b"set-cookie", cookie.encode())]
+            await send(message)
+
+        await self.app(scope, receive, send_with_cookie)
+
+
+# -- the app --------------------------------------------------------------------------
+
+
+def _plotly_js() -> Path:
+    try:
+        path = Path(str(resources.files("plotly") / "package_data" / "plotly.min.js"))
+    except ModuleNotFoundError:
+        raise GuiError(
+            "the live plots need plotly.js from the 'plotly' package: install the 'web' "
+            "extra, pip install 'rtcorr[web]'"
+        ) from None
+    return path
+
+
+def create_app(controller: Controller, token: str | None = None) -> FastAPI:
+    """Build the FastAPI app of the live measurement app around a controller.
+
+    Parameters
+    ----------
+    controller : Controller
+        The state and threads; the app neither starts nor closes it.
+    token : str, optional
+        When given, every request and the WebSocket must carry it.
+
+    Returns
+    -------
+    FastAPI
+        The app (with the token guard when there is a token).
+    """
+    app = FastAPI(
+        # FastAPI's /docs and /redoc pages load their scripts from a CDN: not here.
+        docs_url=None,
+        redoc_url=None,
+        title="rtcorr live measurement",
+        version=_version(),
+        description=(
+            "The API behind `rtcorr gui`: place points and extensometers on the live "
+            "frame, set the scale and the settings, start and stop a measurement, read "
+            "its samples and download its files. The page uses this API and the "
+            "WebSocket /ws only (see docs/gui.md)."
+        ),
+    )
+
+    @app.exception_handler(GuiError)
+    async def refused(request: Request, error: GuiError) -> JSONResponse:
+        return JSONResponse({"detail": str(error)}, status_code=error.status)
+
+    @app.exception_handler(RtcorrError)
+    async def invalid(request: Request, error: RtcorrError) -> JSONResponse:
+        return JSONResponse({"detail": str(error)}, status_code=422)
+
+    app.mount("/static", StaticFiles(directory=STATIC), name="static")
+
+    @app.get("/", include_in_schema=False)
+    async def page() -> FileResponse:
+        return FileResponse(STATIC / "index.html", headers={"Cache-Control": "no-cache"})
+
+    @app.get("/vendor/plotly.min.js", include_in_schema=False)
+    async def plotly() -> FileResponse:
+        return FileResponse(_plotly_js(), media_type="text/javascript")
+
+    # -- state and source
+
+    @app.get("/api/state", tags=["state"])
+    async def get_state() -> dict[str, Any]:
+        """Get the whole set-up: settings, gauges, reference, scale, source, measurement."""
+        return controller.state()
+
+    @app.get("/api/source", tags=["state"])
+    async def get_source() -> dict[str, Any]:
+        """Get the source and the camera status: model, exposure, frame rate, chip temperature."""
+        return controller.source_info()
+
+    @app.get("/api/preview", tags=["state"], response_class=Response)
+    async def get_preview(
+        x0: float = 0,
+        y0: float = 0,
+        x1: float = 1e9,
+        y1: float = 1e9,
+        width: int = 960,
+        height: int = 720,
+    ) -> Response:
+        """Get the live frame as the WebSocket sends it: a 28-byte header, then 8-bit pixels."""
+        data = await asyncio.to_thread(controller.preview, View(x0, y0, x1, y1, width, height))
+        if data is None:
+            return JSONResponse({"detail": "no frame yet"}, status_code=503)
+        return Response(data, media_type="application/octet-stream")
+
+    # -- points
+
+    @app.get("/api/points", tags=["gauges"])
+    async def list_points() -> list[dict[str, Any]]:
+        """List the points: id, name, x, y (px)."""
+        return controller.points()
+
+    @app.post("/api/points", tags=["gauges"], status_code=201)
+    async def add_point(body: PointIn) -> dict[str, Any]:
+        """Place a tracked point; its N × N subset must fit in the frame."""
+        return controller.add_point(body.x, body.y, body.name)
+
+    @app.patch("/api/points/{point_id}", tags=["gauges"])
+    async def update_point(point_id: str, body: PointPatch) -> dict[str, Any]:
+        """Rename or move a point."""
+        return controller.update_point(point_id, name=body.name, x=body.x, y=body.y)
+
+    @app.delete("/api/points/{point_id}", tags=["gauges"])
+    async def delete_point(point_id: str) -> dict[str, Any]:
+        """Delete a point and the extensometers that end at it; says which went."""
+        return controller.delete_point(point_id)
+
+    @app.get("/api/points/{point_id}/quality", tags=["set-up"])
+    async def point_quality(point_id: str) -> dict[str, Any]:
+        """Assess the pattern of the point's subset: MIG, entropy, uniqueness, noise floor."""
+        return await asyncio.to_thread(controller.quality, point_id)
+
+    # -- extensometers
+
+    @app.get("/api/extensometers", tags=["gauges"])
+    async def list_extensometers() -> list[dict[str, Any]]:
+        """List the extensometers: id, name, a, b (point ids), length_px."""
+        return controller.extensometers()
+
+    @app.post("/api/extensometers", tags=["gauges"], status_code=201)
+    async def add_extensometer(body: ExtensometerIn) -> dict[str, Any]:
+        """Place an extensometer between two points (ids, or positions for new points)."""
+        ends = [e if isinstance(e, str) else (e.x, e.y) for e in (body.a, body.b)]
+        return controller.add_extensometer(ends[0], ends[1], body.name)
+
+    @app.patch("/api/extensometers/{gauge_id}", tags=["gauges"])
+    async def update_extensometer(gauge_id: str, body: ExtensometerPatch) -> dict[str, Any]:
+        """Rename an extensometer."""
+        return controller.update_extensometer(gauge_id, name=body.name)
+
+    @app.delete("/api/extensometers/{gauge_id}", tags=["gauges"])
+    async def delete_extensometer(gauge_id: str) -> dict[str, Any]:
+        """Delete an extensometer; its points stay."""
+        return controller.delete_extensometer(gauge_id)
+
+    @app.put("/api/reference", tags=["gauges"])
+    async def set_reference(body: ReferenceIn) -> dict[str, Any]:
+        """Mark a point as the stationary reference (its motion is subtracted), or none."""
+        return controller.set_reference(body.point)
+
+    @app.put("/api/scale", tags=["gauges"])
+    async def set_scale(body: ScaleIn) -> dict[str, Any]:
+        """Set the scale from two points and their distance in mm, or as px/mm; or remove it."""
+        return controller.set_scale(
+            px_per_mm=body.px_per_mm,
+            a=None if body.a is None else (body.a.x, body.a.y),
+            b=None if body.b is None else (body.b.x, body.b.y),
+            length_mm=body.length_mm,
+        )
+
+    # -- settings and config
+
+    @app.get("/api/settings", tags=["settings"])
+    async def get_settings() -> dict[str, Any]:
+        """N, κ, mode, sampling rate (null: every frame), saving frames, project."""
+        return controller.settings.as_dict()
+
+    @app.patch("/api/settings", tags=["settings"])
+    async def update_settings(body: SettingsPatch) -> dict[str, Any]:
+        """Change some settings; a new N must fit every point."""
+        changes = {name: getattr(body, name) for name in body.model_fields_set}
+        for name in ("subset", "upsample", "mode", "save_frames", "project"):
+            if name in changes and changes[name] is None:
+                raise InvalidRequestError(f"{name} cannot be null")
+        return controller.update_settings(**changes)
+
+    @app.get("/api/config", tags=["settings"], response_class=PlainTextResponse)
+    async def get_config(download: bool = False) -> PlainTextResponse:
+        """Get the set-up as the TOML config of DESIGN.md, which `rtcorr measure --config` reads."""
+        headers = {"Content-Disposition": 'attachment; filename="rtcorr.toml"'} if download else {}
+        return PlainTextResponse(
+            controller.config_toml(), media_type="application/toml", headers=headers
+        )
+
+    @app.put(
+        "/api/config",
+        tags=["settings"],
+        openapi_extra={
+            "requestBody": {
+                "required": True,
+                "content": {"application/toml": {"schema": {"type": "string"}}},
+            }
+        },
+    )
+    async def put_config(request: Request) -> dict[str, Any]:
+        """Load a TOML config: replaces points, extensometers, scale, N, κ and mode."""
+        raw = await request.body()
+        try:
+            text = raw.decode("utf-8")
+        except UnicodeDecodeError:
+            raise InvalidRequestError("the config must be UTF-8 TOML text") from None
+        return controller.load_toml(text)
+
+    # -- set-up aids
+
+    @app.get("/api/focus", tags=["set-up"])
+    async def get_focus() -> dict[str, Any]:
+        """Read the focus meter: mean intensity gradient of the frame or region (eq. 6.1)."""
+        return await asyncio.to_thread(controller.focus)
+
+    @app.put("/api/focus", tags=["set-up"])
+    async def set_focus(body: FocusIn) -> dict[str, Any]:
+        """Measure the focus on a region [x0, y0, x1, y1] px, or on the whole frame (null)."""
+        controller.set_focus_region(body.roi)
+        return await asyncio.to_thread(controller.focus, refresh=True)
+
+    # -- measurement
+
+    @app.get("/api/measurement", tags=["measurement"])
+    async def get_measurement() -> dict[str, Any]:
+        """Get the current or last measurement: state, frames, rate, dropped, lag, folder."""
+        return controller.measurement_status()
+
+    @app.post("/api/measurement/start", tags=["measurement"], status_code=201)
+    async def start() -> dict[str, Any]:
+        """START: measure the live frames into a new folder of the project."""
+        return await asyncio.to_thread(controller.start_measurement)
+
+    @app.post("/api/measurement/stop", tags=["measurement"])
+    async def stop() -> dict[str, Any]:
+        """STOP: end the measurement; its folder is complete when this answers."""
+        return await asyncio.to_thread(controller.stop_measurement)
+
+    @app.get("/api/measurement/samples", tags=["measurement"])
+    async def get_samples(since: int = 0, most: int = 300) -> dict[str, Any]:
+        """Get the samples after the first `since`, thinned to `most` (the live plots' data)."""
+        if most < 1:
+            raise InvalidRequestError(f"most must be at least 1, got {most}")
+        return controller.samples(since, most=most)
+
+    # -- results
+
+    @app.get("/api/measurements", tags=["results"])
+    async def list_measurements() -> list[dict[str, Any]]:
+        """List the project's measurements, newest first."""
+        return controller.measurements()
+
+    @app.get("/api/measurements/{name}/{file}", tags=["results"], response_model=None)
+    async def measurement_file(name: str, file: str) -> Response:
+        """Download results.csv, meta.json or config.toml of a measurement."""
+        found = controller.measurement_file(name, file)
+        disposition = {"Content-Disposition": f'attachment; filename="{name}_{file}"'}
+        if isinstance(found, str):
+            return PlainTextResponse(found, media_type="application/toml", headers=disposition)
+        media = "text/csv" if file.endswith(".csv") else "application/json"
+        return FileResponse(found, media_type=media, headers=disposition)
+
+    # -- the live channel
+
+    @app.websocket("/ws")
+    async def live(websocket: WebSocket) -> None:
+        await websocket.accept()
+        client: dict[str, Any] = {"view": View(), "frame": None}
+
+        async def listen() -> None:
+            while True:
+                message = await websocket.receive_json()
+                if isinstance(message, dict) and message.get("type") == "view":
+                    try:
+                        client["view"] = View(
+                            float(message["x0"]),
+                            float(message["y0"]),
+                            float(message["x1"]),
+                            float(message["y1"]),
+                            int(message["width"]),
+                            int(message["height"]),
+                        )
+                    except (KeyError, TypeError, ValueError):
+                        continue
+                    client["frame"] = None
+
+        listener = asyncio.create_task(listen())
+        number, since = 0, 0
+        tick = 0
+        every = max(1, round(PREVIEW_RATE / STATUS_RATE))
+        try:
+            while not listener.done():
+                # Cheap calls (a strided view, a few dicts) run inline: a thread hop per
+                # tick would cost the measuring thread more, in switches of the GIL.
+                data = controller.preview(client["view"], since=client["frame"])
+                if data is not None:
+                    client["frame"] = int.from_bytes(data[4:8], "little")
+                    await websocket.send_bytes(data)
+                if tick % every == 0:
+                    await websocket.send_json(_status(controller))
+                # Samples are polled at every tick, so the first of a measurement is
+                # plotted at once; later ones go in batches at the status rate.
+                current, count = controller.progress()
+                reset = current != number
+                if reset or (count > since and (since == 0 or tick % every == 0)):
+                    if reset:
+                        number, since = current, 0
+                    batch = controller.samples(since, most=HISTORY if since == 0 else 60)
+                    batch.update(type="samples", reset=reset)
+                    since = batch["count"]
+                    await websocket.send_json(batch)
+                tick += 1
+                await asyncio.sleep(1.0 / PREVIEW_RATE)
+        except (WebSocketDisconnect, RuntimeError):
+            pass
+        finally:
+            listener.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await listener
+
+    if token is not None:
+        app.add_middleware(TokenGuard, token=token)
+    return app
+
+
+def _status(controller: Controller) -> dict[str, Any]:
+    return {
+        "type": "status",
+        "version": controller.version,
+        "source": controller.source_info(),
+        "measurement": controller.measurement_status(),
+        "focus": controller.focus(),
+    }
+
+
+def _version() -> str:
+    from rtcorr._version import __version__
+
+    return __version__
+
+
+def is_loopback(host: str) -> bool:
+    """Return True for an address only this machine can reach (127.0.0.0/8, ::1, localhost)."""
+    import ipaddress
+
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+class LiveServer:
+    """The app served by uvicorn: in the foreground (`run`) or in a thread (`start`, `stop`).
+
+    Parameters
+    ----------
+    controller : Controller
+        Started by the caller.
+    host, port : str, int
+        Where to listen; port 0 takes any free port (`url` says which).
+    token : str, optional
+        Required on every request when given.
+
+    Raises
+    ------
+    GuiError
+        When the address cannot be listened on.
+
+    Examples
+    --------
+    >>> import tempfile, httpx
+    >>> from rtcorr.app.web.controller import Controller
+    >>> with Controller("synthetic:?size=320x240", out=tempfile.mkdtemp()) as controller:
+    ...     with LiveServer(controller, port=0) as server:
+    ...         httpx.get(server.url + "api/settings").json()["subset"]
+    64
+    """
+
+    def __init__(
+        self,
+        controller: Controller,
+        *,
+        host: str = "127.0.0.1",
+        port: int = 8765,
+        token: str | None = None,
+    ) -> None:
+        import uvicorn
+
+        family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        self._socket = socket.socket(family, socket.SOCK_STREAM)
+        self._socket.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            self._socket.bind((host, port))
+        except OSError as error:
+            self._socket.close()
+            raise GuiError(
+                f"cannot listen on {host}:{port} ({error.strerror}); choose another --port, "
+                "or --port 0 for any free one"
+            ) from None
+        self.port = int(self._socket.getsockname()[1])
+        shown = f"[{host}]" if ":" in host else host
+        #: The page's address, with ``?token=`` when there is a token.
+        self.url = f"http://{shown}:{self.port}/" + (f"?token={token}" if token else "")
+        config = uvicorn.Config(
+            create_app(controller, token),
+            log_level="warning",
+            lifespan="off",
+            ws_ping_interval=20,
+            # Deflating every preview (speckle hardly compresses) would cost the server
+            # several ms of CPU per frame and the browser as much to inflate it.
+            ws_per_message_deflate=False,
+        )
+        self._server = uvicorn.Server(config)
+        self._thread: threading.Thread | None = None
+
+    def run(self, on_ready: Callable[[str], None] | None = None) -> None:
+        """Serve until Ctrl-C (or `stop`); `on_ready` is called with `url` once listening."""
+        if on_ready is not None:
+            original = self._server.startup
+
+            async def startup(sockets: list[socket.socket] | None = None) -> None:
+                await original(sockets=sockets)
+                on_ready(self.url)
+
+            self._server.startup = startup  # type: ignore[method-assign]
+        try:
+            self._server.run(sockets=[self._socket])
+        finally:
+            self._socket.close()
+
+    def start(self, timeout: float = 10.0) -> LiveServer:
+        """Serve in a background thread; return once listening."""
+        ready = threading.Event()
+        self._thread = threading.Thread(
+            target=self.run, args=(lambda _: ready.set(),), name="rtcorr-web", daemon=True
+        )
+        self._thread.start()
+        if not ready.wait(timeout):
+            raise GuiError(f"the web server did not start within {timeout:g} s")
+        return self
+
+    def stop(self) -> None:
+        """Stop serving (the open WebSockets are closed) and wait for the thread."""
+        self._server.should_exit = True
+        if self._thread is not None:
+            self._thread.join(timeout=10)
+
+    def __enter__(self) -> LiveServer:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+def serve(
+    controller: Controller,
+    *,
+    host: str = "127.0.0.1",
+    port: int = 8765,
+    token: str | None = None,
+    on_ready: Callable[[str], None] | None = None,
+) -> None:
+    """Serve the app with uvicorn in the foreground until Ctrl-C; `port` 0 takes any free port.
+
+    Parameters
+    ----------
+    controller : Controller
+        Started by the caller.
+    host, port : str, int
+        Where to listen.
+    token : str, optional
+        Required on every request when given.
+    on_ready : callable, optional
+        Called with the page's URL (with ``?token=`` when there is one) once listening.
+    """
+    LiveServer(controller, host=host, port=port, token=token).run(on_ready)

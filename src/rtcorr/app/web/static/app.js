@@ -1,0 +1,927 @@
+// rtcorr live measurement page. Vanilla JS, no build step: everything it does goes
+// through the REST API (/openapi.json) and the WebSocket /ws, as scripts can.
+"use strict";
+
+const $ = (id) => document.getElementById(id);
+const canvas = $("live");
+const ctx = canvas.getContext("2d");
+const offscreen = document.createElement("canvas");
+const offctx = offscreen.getContext("2d");
+
+const app = {
+  state: null,            // GET /api/state
+  version: -1,
+  status: null,           // the last status message
+  tool: "select",
+  selected: null,         // {kind: "point"|"extensometer", id}
+  pending: [],            // clicks waiting for their partner: [{x, y, id?}]
+  view: null,             // {x0, y0, s}: image x at the left edge, css px per image px
+  preview: null,          // {x0, y0, step, w, h, index}
+  positions: {},          // point name -> [x, y] px of the newest sample
+  latest: {},             // name -> latest values for the list
+  number: 0,              // measurement number the plots show
+  plotted: false,
+  startClicked: null,
+  drag: null,
+  lastState: "idle",
+  exaggeration: 1,
+};
+
+// -- REST -------------------------------------------------------------------------
+
+async function api(method, path, body, raw = false) {
+  const options = { method, headers: {} };
+  if (body !== undefined) {
+    if (typeof body === "string") {
+      options.body = body;
+      options.headers["Content-Type"] = "application/toml";
+    } else {
+      options.body = JSON.stringify(body);
+      options.headers["Content-Type"] = "application/json";
+    }
+  }
+  const response = await fetch(path, options);
+  if (!response.ok) {
+    let detail = response.statusText;
+    try {
+      const data = await response.json();
+      detail = typeof data.detail === "string" ? data.detail
+        : (data.detail || []).map((d) => `${(d.loc || []).join(".")}: ${d.msg}`).join("; ");
+    } catch (_) { /* not JSON */ }
+    say(detail);
+    throw new Error(detail);
+  }
+  say("");
+  return raw ? response.text() : response.json();
+}
+
+function say(text, ok = false) {
+  const box = $("message");
+  box.textContent = text;
+  box.classList.toggle("ok", ok);
+}
+
+async function refresh() {
+  const state = await api("GET", "/api/state");
+  app.state = state;
+  app.version = state.version;
+  if (app.selected && !findGauge(app.selected)) app.selected = null;
+  renderGauges();
+  renderEditor();
+  renderSettings();
+  renderScale();
+  if (!app.view) fit();
+  redraw();
+}
+
+function findGauge(sel) {
+  if (!app.state || !sel) return null;
+  const list = sel.kind === "point" ? app.state.points : app.state.extensometers;
+  return list.find((g) => g.id === sel.id) || null;
+}
+
+function pointById(id) {
+  return app.state.points.find((p) => p.id === id);
+}
+
+// -- the view ---------------------------------------------------------------------
+
+function frameSize() {
+  const s = app.state && app.state.source;
+  return s ? [s.width, s.height] : [640, 480];
+}
+
+function fit() {
+  const [w, h] = frameSize();
+  const cw = canvas.clientWidth, ch = canvas.clientHeight;
+  const s = Math.min(cw / w, ch / h);
+  app.view = { x0: -0.5 - (cw / s - w) / 2, y0: -0.5 - (ch / s - h) / 2, s };
+  app.fitted = true;
+  viewChanged();
+}
+
+function zoom(factor, cx, cy) {
+  const v = app.view;
+  if (cx === undefined) { cx = canvas.clientWidth / 2; cy = canvas.clientHeight / 2; }
+  const x = v.x0 + cx / v.s, y = v.y0 + cy / v.s;
+  const s = Math.min(Math.max(v.s * factor, 0.05), 64);
+  app.view = { x0: x - cx / s, y0: y - cy / s, s };
+  app.fitted = false;
+  viewChanged();
+}
+
+function toImage(event) {
+  const box = canvas.getBoundingClientRect();
+  const v = app.view;
+  return { x: v.x0 + (event.clientX - box.left) / v.s, y: v.y0 + (event.clientY - box.top) / v.s };
+}
+
+function toCanvas(x, y) {
+  const v = app.view;
+  return [(x - v.x0) * v.s, (y - v.y0) * v.s];
+}
+
+let viewTimer = null;
+function viewChanged() {
+  redraw();
+  canvas.dataset.view = JSON.stringify(app.view);
+  clearTimeout(viewTimer);
+  viewTimer = setTimeout(sendView, 60);
+}
+
+function visibleRegion() {
+  const v = app.view;
+  return [v.x0, v.y0, v.x0 + canvas.clientWidth / v.s, v.y0 + canvas.clientHeight / v.s];
+}
+
+function sendView() {
+  if (!app.view) return;
+  const [x0, y0, x1, y1] = visibleRegion();
+  const dpr = window.devicePixelRatio || 1;
+  send({
+    type: "view", x0, y0, x1, y1,
+    width: Math.max(1, Math.round(canvas.clientWidth * dpr)),
+    height: Math.max(1, Math.round(canvas.clientHeight * dpr)),
+  });
+  if ($("focus-zoom").checked) setFocusRegion();
+}
+
+function resize() {
+  const dpr = window.devicePixelRatio || 1;
+  canvas.width = Math.round(canvas.clientWidth * dpr);
+  canvas.height = Math.round(canvas.clientHeight * dpr);
+  if (app.state && (app.fitted || !app.view)) fit();
+  else viewChanged();
+  redraw();
+}
+
+function displaced(point) {
+  // Where to draw a point: its reference position moved by the measured displacement,
+  // exaggerated, while a measurement of these points has samples.
+  const pos = app.positions[point.name];
+  if (!pos || pos[0] === null) return [point.x, point.y];
+  const k = app.exaggeration;
+  return [point.x + k * (pos[0] - point.x), point.y + k * (pos[1] - point.y)];
+}
+
+// Drawn on demand, once per animation frame at most: an idle page costs nothing.
+let drawPending = false;
+function redraw() {
+  if (!drawPending) { drawPending = true; requestAnimationFrame(draw); }
+}
+
+function draw() {
+  drawPending = false;
+  if (!app.view) return;
+  const dpr = window.devicePixelRatio || 1;
+  ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
+  ctx.fillStyle = "#000";
+  ctx.fillRect(0, 0, canvas.clientWidth, canvas.clientHeight);
+  const p = app.preview;
+  if (p) {
+    ctx.imageSmoothingEnabled = app.view.s * p.step < 2;
+    const [X, Y] = toCanvas(p.x0 - 0.5, p.y0 - 0.5);
+    ctx.drawImage(offscreen, X, Y, p.w * p.step * app.view.s, p.h * p.step * app.view.s);
+  }
+  if (!app.state) return;
+  const n = app.state.settings.subset;
+  ctx.lineWidth = 1.5;
+  for (const g of app.state.extensometers) {
+    const a = pointById(g.a), b = pointById(g.b);
+    const [ax, ay] = toCanvas(...displaced(a));
+    const [bx, by] = toCanvas(...displaced(b));
+    const chosen = app.selected && app.selected.kind === "extensometer" && app.selected.id === g.id;
+    ctx.strokeStyle = chosen ? colour("--sel") : colour("--ext");
+    ctx.lineWidth = chosen ? 3 : 2;
+    ctx.beginPath(); ctx.moveTo(ax, ay); ctx.lineTo(bx, by); ctx.stroke();
+    ctx.fillStyle = ctx.strokeStyle;
+    ctx.font = "12px system-ui";
+    ctx.fillText(g.name, (ax + bx) / 2 + 6, (ay + by) / 2 - 6);
+  }
+  for (const pt of app.state.points) {
+    const [x, y] = toCanvas(...displaced(pt));
+    const half = (n / 2) * app.view.s;
+    const chosen = app.selected && app.selected.kind === "point" && app.selected.id === pt.id;
+    const reference = app.state.reference_point === pt.id;
+    ctx.strokeStyle = chosen ? colour("--sel") : reference ? colour("--ref") : colour("--point");
+    ctx.lineWidth = chosen ? 2.5 : 1.5;
+    ctx.strokeRect(x - half, y - half, 2 * half, 2 * half);
+    ctx.beginPath(); ctx.moveTo(x - 5, y); ctx.lineTo(x + 5, y); ctx.moveTo(x, y - 5); ctx.lineTo(x, y + 5); ctx.stroke();
+    ctx.fillStyle = ctx.strokeStyle;
+    ctx.font = "12px system-ui";
+    ctx.fillText(pt.name + (reference ? " (ref)" : ""), x + half + 3, y - half + 11);
+  }
+  ctx.strokeStyle = colour("--accent");
+  ctx.setLineDash([4, 3]);
+  for (const c of app.pending) {
+    const [x, y] = toCanvas(c.x, c.y);
+    ctx.beginPath(); ctx.arc(x, y, 5, 0, 2 * Math.PI); ctx.stroke();
+  }
+  if (app.pending.length && app.hover) {
+    const [ax, ay] = toCanvas(app.pending[0].x, app.pending[0].y);
+    const [bx, by] = toCanvas(app.hover.x, app.hover.y);
+    ctx.beginPath(); ctx.moveTo(ax, ay); ctx.lineTo(bx, by); ctx.stroke();
+  }
+  ctx.setLineDash([]);
+}
+
+const colours = {};
+function colour(name) {
+  // Read once: getComputedStyle at every frame would restyle the page 15 times a second.
+  if (!(name in colours)) {
+    colours[name] = getComputedStyle(document.documentElement).getPropertyValue(name).trim();
+  }
+  return colours[name];
+}
+
+function showPreview(buffer) {
+  const view = new DataView(buffer);
+  const magic = String.fromCharCode(...new Uint8Array(buffer, 0, 4));
+  if (magic !== "RTCF") return;
+  const index = view.getUint32(4, true);
+  const w = view.getUint16(16, true), h = view.getUint16(18, true);
+  const x0 = view.getUint16(20, true), y0 = view.getUint16(22, true);
+  const step = view.getUint16(24, true);
+  const grey = new Uint8Array(buffer, 28, w * h);
+  if (offscreen.width !== w || offscreen.height !== h || !app.pixels) {
+    offscreen.width = w; offscreen.height = h;
+    app.pixels = offctx.createImageData(w, h);
+    app.rgba = new Uint32Array(app.pixels.data.buffer);
+  }
+  const image = app.pixels, rgba = app.rgba;
+  for (let i = 0; i < grey.length; i++) {
+    const g = grey[i];
+    rgba[i] = 0xff000000 | (g << 16) | (g << 8) | g;
+  }
+  offctx.putImageData(image, 0, 0);
+  app.preview = { x0, y0, step, w, h, index };
+  canvas.dataset.frame = String(index);
+  redraw();
+}
+
+// -- mouse and keys ---------------------------------------------------------------
+
+function hit(at) {
+  // The point or extensometer under the cursor: within the subset square or 8 css px.
+  if (!app.state) return null;
+  const tolerance = 8 / app.view.s;
+  const half = app.state.settings.subset / 2;
+  let best = null, bestDistance = Infinity;
+  for (const pt of app.state.points) {
+    const [x, y] = displaced(pt);
+    const d = Math.hypot(at.x - x, at.y - y);
+    if (d < Math.max(tolerance, Math.min(half, 20 / app.view.s)) && d < bestDistance) {
+      best = { kind: "point", id: pt.id }; bestDistance = d;
+    }
+  }
+  if (best) return best;
+  for (const g of app.state.extensometers) {
+    const [ax, ay] = displaced(pointById(g.a));
+    const [bx, by] = displaced(pointById(g.b));
+    const length = Math.hypot(bx - ax, by - ay) || 1;
+    const t = Math.max(0, Math.min(1, ((at.x - ax) * (bx - ax) + (at.y - ay) * (by - ay)) / length ** 2));
+    const d = Math.hypot(at.x - (ax + t * (bx - ax)), at.y - (ay + t * (by - ay)));
+    if (d < tolerance) return { kind: "extensometer", id: g.id };
+  }
+  return null;
+}
+
+function setTool(tool) {
+  app.tool = tool;
+  app.pending = [];
+  $("scale-form").hidden = true;
+  for (const b of document.querySelectorAll("[data-tool]")) b.classList.toggle("on", b.dataset.tool === tool);
+  const hints = {
+    select: "click to select, drag a point to move it, drag the image to pan, wheel to zoom",
+    point: "click to place a point",
+    extensometer: "click the two ends (an existing point or anywhere)",
+    scale: "click two points a known length apart",
+  };
+  $("hint").textContent = hints[tool];
+  redraw();
+}
+
+canvas.addEventListener("mousedown", (event) => {
+  if (!app.state || event.button !== 0) return;
+  const at = toImage(event);
+  if (app.tool === "select") {
+    const target = hit(at);
+    if (target) {
+      select(target);
+      if (target.kind === "point" && !measuring()) {
+        const pt = pointById(target.id);
+        app.drag = { kind: "point", id: pt.id, dx: pt.x - at.x, dy: pt.y - at.y, moved: false };
+      }
+    } else {
+      select(null);
+      app.drag = { kind: "pan", x: event.clientX, y: event.clientY, view: { ...app.view } };
+    }
+  }
+});
+
+window.addEventListener("mousemove", (event) => {
+  if (app.view && (app.tool === "extensometer" || app.tool === "scale")) {
+    app.hover = toImage(event); redraw();
+  }
+  const d = app.drag;
+  if (!d) return;
+  if (d.kind === "pan") {
+    const v = d.view;
+    app.view = { x0: v.x0 - (event.clientX - d.x) / v.s, y0: v.y0 - (event.clientY - d.y) / v.s, s: v.s };
+    app.fitted = false;
+    viewChanged();
+  } else {
+    const at = toImage(event);
+    const pt = pointById(d.id);
+    pt.x = Math.round((at.x + d.dx) * 100) / 100;
+    pt.y = Math.round((at.y + d.dy) * 100) / 100;
+    d.moved = true;
+    redraw();
+    renderEditor();
+  }
+});
+
+window.addEventListener("mouseup", async () => {
+  const d = app.drag;
+  app.drag = null;
+  if (d && d.kind === "point" && d.moved) {
+    const pt = pointById(d.id);
+    try { await api("PATCH", `/api/points/${d.id}`, { x: pt.x, y: pt.y }); } catch (_) { /* said */ }
+    await refresh();
+  }
+});
+
+canvas.addEventListener("click", async (event) => {
+  if (!app.state) return;
+  const at = toImage(event);
+  at.x = Math.round(at.x * 100) / 100;
+  at.y = Math.round(at.y * 100) / 100;
+  try {
+    if (app.tool === "point") {
+      const made = await api("POST", "/api/points", { x: at.x, y: at.y });
+      app.selected = { kind: "point", id: made.id };
+      await refresh();
+    } else if (app.tool === "extensometer") {
+      const target = hit(at);
+      const end = target && target.kind === "point" ? { id: target.id, ...at } : at;
+      app.pending.push(end);
+      if (app.pending.length === 2) {
+        const [a, b] = app.pending.map((c) => (c.id ? c.id : { x: c.x, y: c.y }));
+        app.pending = [];
+        const made = await api("POST", "/api/extensometers", { a, b });
+        app.selected = { kind: "extensometer", id: made.id };
+        await refresh();
+      }
+    } else if (app.tool === "scale") {
+      app.pending.push(at);
+      if (app.pending.length === 2) {
+        const [a, b] = app.pending;
+        $("scale-px").textContent = `${Math.hypot(b.x - a.x, b.y - a.y).toFixed(2)} px`;
+        $("scale-form").hidden = false;
+        $("scale-length").focus();
+      }
+    }
+  } catch (_) {
+    app.pending = [];
+  }
+  redraw();
+});
+
+canvas.addEventListener("wheel", (event) => {
+  event.preventDefault();
+  const box = canvas.getBoundingClientRect();
+  zoom(event.deltaY < 0 ? 1.25 : 0.8, event.clientX - box.left, event.clientY - box.top);
+}, { passive: false });
+
+document.addEventListener("keydown", (event) => {
+  if (event.target.tagName === "INPUT" || event.target.tagName === "SELECT") return;
+  if (event.key === "Escape") { app.pending = []; $("scale-form").hidden = true; select(null); }
+  else if (event.key === "Delete" || event.key === "Backspace") deleteSelected();
+  else if (event.key === "p") setTool("point");
+  else if (event.key === "e") setTool("extensometer");
+  else if (event.key === "s") setTool("select");
+  else if (event.key === "+" || event.key === "=") zoom(1.25);
+  else if (event.key === "-") zoom(0.8);
+  redraw();
+});
+
+$("scale-form").addEventListener("submit", async (event) => {
+  event.preventDefault();
+  const [a, b] = app.pending;
+  const length = parseFloat($("scale-length").value);
+  try {
+    const result = await api("PUT", "/api/scale", { a, b, length_mm: length });
+    say(`scale: ${result.px_per_mm.toFixed(4)} px/mm`, true);
+    $("scale-form").hidden = true;
+    app.pending = [];
+    setTool("select");
+    await refresh();
+  } catch (_) { /* said */ }
+});
+$("scale-cancel").addEventListener("click", () => { app.pending = []; $("scale-form").hidden = true; redraw(); });
+$("scale-clear").addEventListener("click", async () => { await api("PUT", "/api/scale", {}); await refresh(); });
+
+for (const b of document.querySelectorAll("[data-tool]")) b.addEventListener("click", () => setTool(b.dataset.tool));
+$("zoom-in").addEventListener("click", () => zoom(1.25));
+$("zoom-out").addEventListener("click", () => zoom(0.8));
+$("zoom-fit").addEventListener("click", fit);
+$("exaggeration").addEventListener("input", () => {
+  app.exaggeration = Math.max(1, parseFloat($("exaggeration").value) || 1);
+  localStorage.setItem("rtcorr.exaggeration", String(app.exaggeration));
+  redraw();
+});
+
+// -- the list and the editor ------------------------------------------------------
+
+function measuring() {
+  return app.status && app.status.measurement.state === "measuring";
+}
+
+function select(target) {
+  app.selected = target;
+  renderGauges();
+  renderEditor();
+  highlightPlots();
+  redraw();
+}
+
+function fmt(value, digits = 4) {
+  return value === null || value === undefined ? "—" : Number(value).toFixed(digits);
+}
+
+function renderGauges() {
+  const list = $("gauges");
+  list.replaceChildren();
+  if (!app.state) return;
+  const unit = app.state.unit;
+  const rows = [
+    ...app.state.points.map((p) => ({ kind: "point", g: p })),
+    ...app.state.extensometers.map((e) => ({ kind: "extensometer", g: e })),
+  ];
+  for (const { kind, g } of rows) {
+    const li = document.createElement("li");
+    li.dataset.id = g.id;
+    li.dataset.testid = `gauge-${g.name}`;
+    li.setAttribute("data-testid", `gauge-${g.name}`);
+    if (app.selected && app.selected.id === g.id) li.classList.add("selected");
+    const mark = document.createElement("span");
+    mark.className = `kind ${kind}` + (app.state.reference_point === g.id ? " reference" : "");
+    const name = document.createElement("span");
+    name.textContent = g.name;
+    const where = document.createElement("span");
+    where.className = "value";
+    const values = app.latest[g.name];
+    if (kind === "point") {
+      where.textContent = values ? `u ${fmt(values.u)} v ${fmt(values.v)} ${unit}`
+        : `(${g.x.toFixed(1)}, ${g.y.toFixed(1)})`;
+    } else {
+      where.textContent = values ? `ε ${fmt(values.strain, 6)}` : `${g.length_px.toFixed(1)} px`;
+    }
+    li.append(mark, name, where);
+    li.addEventListener("click", () => select({ kind, id: g.id }));
+    list.append(li);
+  }
+}
+
+async function renderEditor() {
+  const box = $("editor");
+  const g = findGauge(app.selected);
+  box.hidden = !g;
+  if (!g) return;
+  const point = app.selected.kind === "point";
+  $("ed-xy").hidden = !point;
+  $("ed-reference").hidden = !point;
+  if (document.activeElement !== $("ed-name")) $("ed-name").value = g.name;
+  if (point) {
+    if (document.activeElement !== $("ed-x")) $("ed-x").value = g.x;
+    if (document.activeElement !== $("ed-y")) $("ed-y").value = g.y;
+    $("ed-reference").textContent = app.state.reference_point === g.id ? "Not reference" : "Make reference";
+  }
+  const box2 = $("quality");
+  if (!point) { box2.textContent = ""; return; }
+  if (app.drag) return;
+  if (box2.dataset.for === `${g.id}@${g.x},${g.y},${app.state.settings.subset}`) return;
+  box2.dataset.for = `${g.id}@${g.x},${g.y},${app.state.settings.subset}`;
+  try {
+    const q = await api("GET", `/api/points/${g.id}/quality`);
+    box2.replaceChildren();
+    const line = document.createElement("div");
+    line.textContent = `N ${q.size}: MIG ${fmt(q.mig, 2)}, entropy ${fmt(q.entropy_bits, 2)} bits` +
+      (q.crlb_px !== null ? `, noise floor ${fmt(q.crlb_px, 4)} px` : "") +
+      (q.peak_ratio !== null ? `, 2nd peak ${fmt(q.peak_ratio, 2)}` : "");
+    box2.append(line);
+    for (const w of q.warnings) {
+      const warn = document.createElement("div");
+      warn.className = "warn";
+      warn.textContent = "⚠ " + w;
+      box2.append(warn);
+    }
+  } catch (_) { box2.textContent = ""; }
+}
+
+$("ed-apply").addEventListener("click", async () => {
+  const sel = app.selected;
+  if (!sel) return;
+  try {
+    if (sel.kind === "point") {
+      await api("PATCH", `/api/points/${sel.id}`, {
+        name: $("ed-name").value, x: parseFloat($("ed-x").value), y: parseFloat($("ed-y").value),
+      });
+    } else {
+      await api("PATCH", `/api/extensometers/${sel.id}`, { name: $("ed-name").value });
+    }
+  } catch (_) { /* said */ }
+  await refresh();
+});
+
+$("ed-reference").addEventListener("click", async () => {
+  const sel = app.selected;
+  const on = app.state.reference_point === sel.id;
+  try { await api("PUT", "/api/reference", { point: on ? null : sel.id }); } catch (_) { /* said */ }
+  await refresh();
+});
+
+async function deleteSelected() {
+  const sel = app.selected;
+  if (!sel) return;
+  const path = sel.kind === "point" ? "points" : "extensometers";
+  try { await api("DELETE", `/api/${path}/${sel.id}`); } catch (_) { /* said */ }
+  app.selected = null;
+  await refresh();
+}
+$("ed-delete").addEventListener("click", deleteSelected);
+
+function renderScale() {
+  const value = app.state.px_per_mm;
+  $("scale-value").textContent = value ? `${value.toFixed(4)} px/mm (lengths in mm)` : "none (px)";
+}
+
+// -- settings ---------------------------------------------------------------------
+
+function renderSettings() {
+  const form = $("settings");
+  const s = app.state.settings;
+  for (const [name, value] of Object.entries(s)) {
+    const input = form.elements[name];
+    if (!input || document.activeElement === input) continue;
+    if (input.type === "checkbox") input.checked = value;
+    else input.value = value === null ? "" : value;
+  }
+  for (const input of form.elements) if (input.name) input.disabled = measuring();
+}
+
+$("settings").addEventListener("change", async (event) => {
+  const input = event.target;
+  if (!input.name) return;
+  let value;
+  if (input.type === "checkbox") value = input.checked;
+  else if (input.type === "number") value = input.value === "" ? null : Number(input.value);
+  else value = input.value;
+  if (input.name === "rate" && value === 0) value = null;
+  try { await api("PATCH", "/api/settings", { [input.name]: value }); } catch (_) { /* said */ }
+  await refresh();
+  if (input.name === "project") loadResults();
+});
+
+$("config-load").addEventListener("change", async (event) => {
+  const file = event.target.files[0];
+  if (!file) return;
+  try {
+    await api("PUT", "/api/config", await file.text());
+    say(`loaded ${file.name}`, true);
+  } catch (_) { /* said */ }
+  event.target.value = "";
+  await refresh();
+});
+
+// -- focus ------------------------------------------------------------------------
+
+function setFocusRegion() {
+  const roi = $("focus-zoom").checked ? visibleRegion() : null;
+  const [w, h] = frameSize();
+  const clipped = roi && [Math.max(roi[0], 0), Math.max(roi[1], 0), Math.min(roi[2], w), Math.min(roi[3], h)];
+  api("PUT", "/api/focus", { roi: clipped }).catch(() => {});
+}
+$("focus-zoom").addEventListener("change", setFocusRegion);
+
+function renderFocus(focus) {
+  $("focus-value").textContent = focus.mig === null ? "—" : focus.mig.toFixed(3);
+  $("focus-best").textContent = focus.best === null ? "" : `best ${focus.best.toFixed(3)}`;
+  const c = $("focus-history");
+  const g = c.getContext("2d");
+  g.clearRect(0, 0, c.width, c.height);
+  const values = focus.history.map((h) => h[1]);
+  if (values.length < 2) return;
+  const low = Math.min(...values), high = Math.max(...values);
+  const span = high - low || 1;
+  g.strokeStyle = "#4fb3ff";
+  g.beginPath();
+  values.forEach((v, i) => {
+    const x = (i / (values.length - 1)) * c.width;
+    const y = c.height - 3 - ((v - low) / span) * (c.height - 6);
+    if (i === 0) g.moveTo(x, y); else g.lineTo(x, y);
+  });
+  g.stroke();
+}
+
+// -- camera and status ------------------------------------------------------------
+
+let cameraShown = "";
+function renderCamera(source) {
+  const key = JSON.stringify(source);
+  if (key === cameraShown) return;
+  cameraShown = key;
+  const rows = [
+    ["source", source.description],
+    ["frame", `${source.width} × ${source.height} px, ${source.dtype}` + (source.bit_depth ? `, ${source.bit_depth}-bit` : "")],
+    ["frame rate", source.frame_rate ? `${source.frame_rate} /s` : "—"],
+    ["acquired", source.fps === null ? "—" : `${source.fps.toFixed(1)} /s`],
+  ];
+  const cam = source.camera || {};
+  const labels = {
+    driver: "driver", model: "model", serial: "serial", exposure_us: "exposure (µs)",
+    gain_db: "gain (dB)", frame_rate: "camera rate", pixel_format: "pixel format",
+    temperature_c: "chip temperature (°C)", connected: "connected", error: "driver error",
+  };
+  for (const [key, label] of Object.entries(labels)) {
+    if (cam[key] !== undefined && cam[key] !== null) rows.push([label, String(cam[key])]);
+  }
+  if (source.ended) rows.push(["state", source.error ? `failed: ${source.error}` : "ended (holding the last frame)"]);
+  const box = $("camera");
+  box.replaceChildren();
+  for (const [k, v] of rows) {
+    const dt = document.createElement("dt"); dt.textContent = k;
+    const dd = document.createElement("dd"); dd.textContent = v;
+    box.append(dt, dd);
+  }
+}
+
+function renderStatus(message) {
+  app.status = message;
+  const m = message.measurement;
+  const state = m.state || "idle";
+  $("state").textContent = state === "measuring" ? "measuring" : (m.status ? `idle (last: ${m.status})` : "idle");
+  $("state").className = state;
+  $("m-frames").textContent = m.frames || 0;
+  $("m-rate").textContent = m.rate ? m.rate.toFixed(1) : (m.mean_rate ? m.mean_rate.toFixed(1) : "—");
+  $("m-dropped").textContent = m.dropped || 0;
+  $("m-lag").textContent = m.lag_s === null || m.lag_s === undefined ? "—" : `${(m.lag_s * 1000).toFixed(0)} ms`;
+  $("m-elapsed").textContent = (m.elapsed_s || 0).toFixed(1);
+  $("m-folder").textContent = m.folder ? m.folder.split("/").slice(-2).join("/") : "";
+  $("m-folder").title = m.folder || "";
+  $("start").disabled = state === "measuring";
+  $("stop").disabled = state !== "measuring";
+  // Gauges and settings are fixed while measuring (the server refuses changes too).
+  for (const id of ["ed-apply", "ed-reference", "ed-delete", "scale-clear", "config-load"]) {
+    $(id).disabled = state === "measuring";
+  }
+  for (const b of document.querySelectorAll("[data-tool]")) {
+    b.disabled = state === "measuring" && b.dataset.tool !== "select";
+  }
+  if (state === "measuring" && app.tool !== "select") setTool("select");
+  if (m.error) say(`measurement failed: ${m.error}`);
+  if (app.lastState === "measuring" && state !== "measuring") {
+    app.positions = {};  // the gauges go back to where they are placed, ready for the next
+    redraw();
+    loadResults();
+  }
+  if (app.lastState !== state && app.state) { app.lastState = state; renderSettings(); }
+  app.lastState = state;
+  renderCamera(message.source);
+  renderFocus(message.focus);
+  if (message.version !== app.version) refresh();
+}
+
+$("start").addEventListener("click", async () => {
+  app.startClicked = performance.now();
+  delete document.body.dataset.firstPlotMs;
+  try { await api("POST", "/api/measurement/start"); } catch (_) { app.startClicked = null; }
+});
+$("stop").addEventListener("click", async () => {
+  try {
+    const m = await api("POST", "/api/measurement/stop");
+    say(`stopped: ${m.frames} frames in ${m.folder}`, true);
+  } catch (_) { /* said */ }
+  loadResults();
+});
+
+// -- results ----------------------------------------------------------------------
+
+async function loadResults() {
+  const list = $("results");
+  let items = [];
+  try { items = await api("GET", "/api/measurements"); } catch (_) { return; }
+  list.replaceChildren();
+  if (!items.length) { list.textContent = "no measurements in this project yet"; return; }
+  for (const m of items) {
+    const li = document.createElement("li");
+    const title = document.createElement("b");
+    title.textContent = m.name;
+    li.append(title, " ");
+    for (const file of m.files) {
+      const a = document.createElement("a");
+      a.href = `/api/measurements/${encodeURIComponent(m.name)}/${file}`;
+      a.textContent = file;
+      a.download = `${m.name}_${file}`;
+      a.setAttribute("data-testid", file === "results.csv" ? "download-csv" : `download-${file.replace(".", "-")}`);
+      li.append(a);
+    }
+    const meta = document.createElement("span");
+    meta.className = "meta";
+    meta.textContent = `${m.status || "?"}, ${m.frames ?? "?"} frames`;
+    li.append(meta);
+    list.append(li);
+  }
+}
+
+// -- plots ------------------------------------------------------------------------
+
+const PLOTS = {
+  extension: { div: "plot-extension", title: "extension" },
+  strain: { div: "plot-strain", title: "strain" },
+  points: { div: "plot-points", title: "point displacements" },
+};
+let traces = { extension: [], strain: [], points: [] };  // per plot: [{gauge, label}]
+
+function layout(title, unit) {
+  return {
+    title: { text: title, font: { size: 13 } },
+    margin: { l: 55, r: 10, t: 28, b: 36 },
+    paper_bgcolor: "#1f2228", plot_bgcolor: "#16181c",
+    font: { color: "#e4e6ea", size: 11 },
+    xaxis: { title: { text: "time (s)" }, gridcolor: "#333842", zeroline: false },
+    yaxis: { title: { text: unit }, gridcolor: "#333842", zerolinecolor: "#555" },
+    showlegend: true,
+    legend: { x: 1, xanchor: "right", y: 1, bgcolor: "rgba(22,24,28,0.6)", font: { size: 10 } },
+    uirevision: "keep",
+  };
+}
+
+function resetPlots(batch) {
+  const unit = batch.unit || "px";
+  pending = null;
+  traces = { extension: [], strain: [], points: [] };
+  const data = { extension: [], strain: [], points: [] };
+  for (const name of Object.keys(batch.extensometers)) {
+    traces.extension.push({ gauge: name });
+    data.extension.push({ x: [], y: [], name, mode: "lines", type: "scatter" });
+    traces.strain.push({ gauge: name });
+    data.strain.push({ x: [], y: [], name, mode: "lines", type: "scatter" });
+  }
+  for (const name of Object.keys(batch.points)) {
+    for (const c of ["u", "v"]) {
+      traces.points.push({ gauge: name, c });
+      data.points.push({ x: [], y: [], name: `${name} ${c}`, mode: "lines", type: "scatter" });
+    }
+  }
+  series = {
+    extension: data.extension.map(() => ({ x: [], y: [] })),
+    strain: data.strain.map(() => ({ x: [], y: [] })),
+    points: data.points.map(() => ({ x: [], y: [] })),
+  };
+  const config = { displaylogo: false, responsive: true };
+  Plotly.react(PLOTS.extension.div, data.extension, layout("extension", unit), config);
+  Plotly.react(PLOTS.strain.div, data.strain, layout("strain", "1"), config);
+  Plotly.react(PLOTS.points.div, data.points, layout("point displacements", unit), config);
+  highlightPlots();
+}
+
+// The plots are redrawn at most PLOT_INTERVAL ms apart: each redraw costs the browser
+// tens of ms, and on a small machine the browser's time is the measurement's.
+const PLOT_INTERVAL = 330;
+let pending = null, plotTimer = null;
+
+function extend(batch) {
+  if (!batch.t.length) return;
+  if (!pending) pending = { t: [], points: {}, extensometers: {} };
+  pending.t.push(...batch.t);
+  for (const [name, p] of Object.entries(batch.points)) {
+    const into = pending.points[name] || (pending.points[name] = { u: [], v: [] });
+    into.u.push(...p.u); into.v.push(...p.v);
+  }
+  for (const [name, e] of Object.entries(batch.extensometers)) {
+    const into = pending.extensometers[name] || (pending.extensometers[name] = { extension: [], strain: [] });
+    into.extension.push(...e.extension); into.strain.push(...e.strain);
+  }
+  if (!app.plotted) flushPlots();  // the first point at once
+  else if (!plotTimer) plotTimer = setTimeout(flushPlots, PLOT_INTERVAL);
+}
+
+// Each trace keeps at most MAX_POINTS points: beyond, every other one is dropped, so the
+// whole measurement stays in view at a resolution that halves as it grows.
+const MAX_POINTS = 4000;
+let revision = 0;
+let series = { extension: [], strain: [], points: [] };  // per plot: [{x: [], y: []}]
+
+function flushPlots() {
+  plotTimer = null;
+  const batch = pending;
+  pending = null;
+  if (!batch) return;
+  const pick = {
+    extension: (tr) => batch.extensometers[tr.gauge].extension,
+    strain: (tr) => batch.extensometers[tr.gauge].strain,
+    points: (tr) => batch.points[tr.gauge][tr.c],
+  };
+  for (const plot of Object.keys(traces)) {
+    const list = traces[plot];
+    if (!list.length) continue;
+    list.forEach((tr, i) => {
+      const s = series[plot][i];
+      s.x.push(...batch.t);
+      s.y.push(...pick[plot](tr));
+      if (s.x.length > MAX_POINTS) {
+        s.x = s.x.filter((_, k) => k % 2 === 0);
+        s.y = s.y.filter((_, k) => k % 2 === 0);
+      }
+    });
+    const div = $(PLOTS[plot].div);
+    // The arrays grow in place: datarevision tells Plotly that they changed.
+    const data = div.data.map((d, i) => ({ ...d, x: series[plot][i].x, y: series[plot][i].y }));
+    Plotly.react(div, data, { ...div.layout, datarevision: ++revision });
+  }
+  if (!app.plotted && traces.points.length) {
+    app.plotted = true;
+    document.body.dataset.plotted = "true";
+    if (app.startClicked !== null) {
+      document.body.dataset.firstPlotMs = String(Math.round(performance.now() - app.startClicked));
+      app.startClicked = null;
+    }
+  }
+}
+
+function highlightPlots() {
+  const name = findGauge(app.selected) ? findGauge(app.selected).name : null;
+  for (const plot of Object.keys(traces)) {
+    const list = traces[plot];
+    if (!list.length) continue;
+    const div = $(PLOTS[plot].div);
+    if (!div.data) continue;
+    Plotly.restyle(div, {
+      "line.width": list.map((tr) => (tr.gauge === name ? 3 : 1.5)),
+      opacity: list.map((tr) => (name === null || tr.gauge === name ? 1 : 0.35)),
+    });
+  }
+}
+
+function takeSamples(batch) {
+  const named = Object.keys(batch.points).length + Object.keys(batch.extensometers).length;
+  const known = traces.extension.length + traces.points.length;
+  if (batch.reset || (named && !known)) {
+    app.number = batch.number;
+    app.plotted = false;
+    delete document.body.dataset.plotted;
+    resetPlots(batch);
+  }
+  extend(batch);
+  const last = batch.t.length - 1;
+  if (last < 0) return;
+  if (measuring()) app.positions = batch.positions;
+  for (const [name, p] of Object.entries(batch.points)) app.latest[name] = { u: p.u[last], v: p.v[last] };
+  for (const [name, e] of Object.entries(batch.extensometers)) app.latest[name] = { strain: e.strain[last], extension: e.extension[last] };
+  renderGauges();
+  redraw();
+}
+
+// -- the live channel -------------------------------------------------------------
+
+let socket = null;
+function send(message) {
+  if (socket && socket.readyState === WebSocket.OPEN) socket.send(JSON.stringify(message));
+}
+
+function connect() {
+  const scheme = location.protocol === "https:" ? "wss" : "ws";
+  socket = new WebSocket(`${scheme}://${location.host}/ws`);
+  socket.binaryType = "arraybuffer";
+  socket.onopen = () => { document.body.dataset.connected = "true"; sendView(); };
+  socket.onmessage = (event) => {
+    if (typeof event.data !== "string") { showPreview(event.data); return; }
+    const message = JSON.parse(event.data);
+    if (message.type === "status") renderStatus(message);
+    else if (message.type === "samples") takeSamples(message);
+  };
+  socket.onclose = () => {
+    delete document.body.dataset.connected;
+    $("state").textContent = "disconnected — retrying";
+    setTimeout(connect, 1000);
+  };
+}
+
+// -- start ------------------------------------------------------------------------
+
+async function main() {
+  app.exaggeration = Math.max(1, parseFloat(localStorage.getItem("rtcorr.exaggeration")) || 1);
+  $("exaggeration").value = app.exaggeration;
+  setTool("select");
+  resize();
+  new ResizeObserver(resize).observe(canvas.parentElement);
+  await refresh();
+  resize();
+  loadResults();
+  resetPlots({ points: {}, extensometers: {}, unit: app.state.unit });
+  connect();
+  redraw();
+}
+
+main();
