@@ -70,7 +70,9 @@ __all__ = ["CHUNK", "HDF5_FILE", "BatchSummary", "measure_batch", "run_batch"]
 log = logging.getLogger("rtcorr.batch")
 
 #: Frames per chunk by default: fixed boundaries, so results do not depend on workers.
-CHUNK = 256
+#: A chunk is a task: 1024 frames of one subset are some 0.1 s of work, against a few
+#: milliseconds of a Dask round trip.
+CHUNK = 1024
 #: Frames held for one Tracker.update_many call: at most these bytes of frames (256
 #: frames of 256 × 256 px) and these subsets, enough to spread NumPy's cost per call.
 _BLOCK_BYTES = 16 * 2**20

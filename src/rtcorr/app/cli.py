@@ -370,12 +370,14 @@ if typer is not None:
         scheduler: str | None = typer.Option(
             None, help="'local' for a local Dask cluster, or a Dask scheduler address."
         ),
-        chunk: int = typer.Option(256, min=1, help="Frames per task."),
+        chunk: int | None = typer.Option(
+            None, min=1, help="Frames per task (default 1024); results do not depend on workers."
+        ),
         frames: int | None = typer.Option(None, min=1, help="Measure at most this many frames."),
         hdf5: bool = typer.Option(True, help="Also write results.h5."),
     ) -> None:
         """Measure a long recording in chunks over processes or a Dask cluster; resumable."""
-        from rtcorr.app.batch import run_batch
+        from rtcorr.app.batch import CHUNK, run_batch
 
         raise typer.Exit(
             run_batch(
@@ -384,7 +386,7 @@ if typer is not None:
                 out=out,
                 workers=workers,
                 scheduler=scheduler,
-                chunk=chunk,
+                chunk=CHUNK if chunk is None else chunk,
                 frames=frames,
                 hdf5=hdf5,
             )
