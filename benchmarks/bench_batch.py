@@ -4,7 +4,8 @@
 128 x 128): frames/s end to end in this process and with a pool of 2 workers, peak
 Python memory of the parent (tracemalloc); (2) a 100,000-frame 64 x 64 MRAW measured in a
 fresh process: its peak RSS and its workers'; (3) Dask LocalCluster with 2 workers against
-1 worker on that long sequence. (0) first: the tracker alone, frame by frame and in blocks.
+1 worker on that long sequence, each in a fresh process too. (0) first: the tracker
+alone, frame by frame and in blocks.
 
 Run: python benchmarks/bench_batch.py [--frames 20000] [--long 100000] [--skimage 1000]
 """
@@ -96,23 +97,29 @@ def watch():
             pss, rss = pss + info.pss, rss + info.rss
         peak["pss"], peak["rss"] = max(peak["pss"], pss / 2**20), max(peak["rss"], rss / 2**20)
 
-threading.Thread(target=watch, daemon=True).start()
+scheduler = sys.argv[4] if len(sys.argv) > 4 else None
+if scheduler is None:  # reading smaps costs CPU: the Dask runs are timed without it
+    threading.Thread(target=watch, daemon=True).start()
 config = MeasurementConfig(subset=50, upsample=200, points=(Point("p", 32, 32),))
+start = time.perf_counter()
 summary = measure_batch(sys.argv[1], config=config, out=sys.argv[2], workers=int(sys.argv[3]),
-                        hdf5=True, progress=False)
+                        scheduler=scheduler, hdf5=True, progress=False)
+wall = time.perf_counter() - start
 done.set()
-print(json.dumps({"frames": summary.frames, "seconds": summary.seconds, **peak}))
+print(json.dumps({"frames": summary.frames, "seconds": wall, "steady": summary.steady_rate,
+                  "first": summary.first_chunk[0], **peak}))
 """
 
 
-def _long_run(path: str, out: Path, workers: int) -> dict[str, float]:
-    """`measure_batch` in a fresh process: its own peak RSS, not the benchmark's."""
+def _long_run(path: str, out: Path, workers: int, scheduler: str | None = None) -> dict[str, float]:
+    """`measure_batch` in a fresh process, as the command runs it: its own memory and time."""
     import json
     import subprocess
     import sys
 
+    command = [sys.executable, "-c", _LONG_RUN, path, str(out), str(workers)]
     done = subprocess.run(
-        [sys.executable, "-c", _LONG_RUN, path, str(out), str(workers)],
+        command + ([scheduler] if scheduler else []),
         check=True,
         capture_output=True,
         text=True,
@@ -183,20 +190,21 @@ def main() -> None:
             f"{run['pss']:4.0f} MB PSS (sum of RSS, shared pages counted in each process: "
             f"{run['rss']:4.0f} MB; target < 500 MB)"
         )
-        config = MeasurementConfig(subset=50, upsample=200, points=(Point("p", 32, 32),))
-        rates = {}
+        rates, steady = {}, {}
         for workers in (1, args.workers):
-            start = time.perf_counter()
-            summary = measure_batch(
-                long, config=config, out=folder / f"dask{workers}", workers=workers,
-                scheduler="local", progress=False,
-            )  # fmt: skip
-            rates[workers] = summary.frames / (time.perf_counter() - start)
+            dask = _long_run(long, folder / f"dask{workers}", workers, "local")
+            rates[workers] = dask["frames"] / dask["seconds"]
+            steady[workers] = dask["steady"]
             print(
-                f"(3) Dask LocalCluster, {workers} worker(s), the {args.long} frames of (2): "
-                f"{rates[workers]:8.0f} frames/s end to end (cluster start included)"
+                f"(3) Dask LocalCluster, {workers} worker(s), the {args.long} frames of (2), in a "
+                f"fresh process: {rates[workers]:8.0f} frames/s end to end; first rows after "
+                f"{dask['first']:.1f} s (cluster and workers starting), {steady[workers]:8.0f} "
+                "frames/s from then on"
             )
-        print(f"    ratio {args.workers} vs 1: {rates[args.workers] / rates[1]:.2f}x (target 1.7x)")
+        print(
+            f"    ratio {args.workers} vs 1: {rates[args.workers] / rates[1]:.2f}x end to end, "
+            f"{steady[args.workers] / steady[1]:.2f}x from the first rows on (target 1.7x)"
+        )
 
 
 if __name__ == "__main__":

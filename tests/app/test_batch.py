@@ -121,6 +121,17 @@ def test_hdf5_matches_csv(mraw, tmp_path):
             np.testing.assert_array_equal(h5[name][:], results[name])
 
 
+def test_the_summary_tells_start_from_pace(mraw, tmp_path):
+    summary = measure_batch(
+        mraw, config=CONFIG, out=tmp_path / "p", workers=2, chunk=CHUNK, progress=False
+    )
+    at, rows = summary.first_chunk
+    assert rows == CHUNK
+    assert 0 < at <= summary.seconds
+    assert summary.steady_rate == pytest.approx((FRAMES - CHUNK) / (summary.seconds - at))
+    assert summary.rate == pytest.approx(FRAMES / summary.seconds)
+
+
 def test_slice_of_a_sequence(mraw, tmp_path):
     sequence = open_source(mraw)
     summary = measure_batch(sequence[:24], config=CONFIG, out=tmp_path / "s", workers=2, chunk=8)

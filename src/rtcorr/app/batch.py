@@ -125,6 +125,9 @@ class BatchSummary:
         Rows already there when it started (0 for a new folder).
     seconds : float
         Wall-clock time of this run.
+    first_chunk : tuple of (float, int)
+        When the first chunk's rows came (s from the start: the cost of starting the
+        workers and opening the source in each) and how many they were.
     status : str
         ``"complete"``, ``"limit"`` (``frames`` reached) or ``"interrupted"``.
     """
@@ -136,11 +139,19 @@ class BatchSummary:
     seconds: float = 0.0
     status: str = "complete"
     messages: list[str] = field(default_factory=list)
+    first_chunk: tuple[float, int] = (0.0, 0)
 
     @property
     def rate(self) -> float:
         """Frames measured by this run per second of wall clock."""
         return self.measured / self.seconds if self.seconds > 0 else float("nan")
+
+    @property
+    def steady_rate(self) -> float:
+        """Frames per second after the first chunk: the workers' pace, their start left out."""
+        at, rows = self.first_chunk
+        busy = self.seconds - at
+        return (self.measured - rows) / busy if busy > 0 else float("nan")
 
 
 # -- workers ----------------------------------------------------------------------------
@@ -306,12 +317,21 @@ def _dask_results(
         ) from None
     cluster = None
     if scheduler == "local":
-        cluster = LocalCluster(
-            n_workers=workers,
-            threads_per_worker=1,
-            processes=True,
-            dashboard_address=None,
-        )
+        import dask
+
+        # Dask's nanny sets MALLOC_TRIM_THRESHOLD_, which turns off glibc's adaptive
+        # mmap threshold: each of the tracker's megabyte temporaries is then mapped and
+        # faulted in afresh, 20 % of a worker's time (measured). One BLAS thread a worker
+        # stays, as it should with a worker per core.
+        environ = dict(dask.config.get("distributed.nanny.pre-spawn-environ", {}))
+        environ.pop("MALLOC_TRIM_THRESHOLD_", None)
+        with dask.config.set({"distributed.nanny.pre-spawn-environ": environ}):
+            cluster = LocalCluster(
+                n_workers=workers,
+                threads_per_worker=1,
+                processes=True,
+                dashboard_address=None,
+            )
         client = Client(cluster)
     else:
         try:
@@ -706,6 +726,8 @@ def _measure(
             writer.put_many(rows.frames, rows.times, rows.values)
             if table is not None:
                 table.append_rows(rows)
+            if not summary.measured:
+                summary.first_chunk = (time.monotonic() - started, len(rows.frames))
             summary.measured += len(rows.frames)
             shown(writer.rows)
         shown(writer.rows, final=True)
