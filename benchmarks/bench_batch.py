@@ -13,6 +13,7 @@ Run: python benchmarks/bench_batch.py [--frames 20000] [--long 100000] [--skimag
 from __future__ import annotations
 
 import argparse
+import os
 import resource
 import tempfile
 import time
@@ -183,6 +184,9 @@ def main() -> None:
             "(flat in length)"
         )
         long = _mraw(folder, args.long, 64)
+        # Let the 400 MB just written reach the disk first: its write-back would otherwise
+        # take CPU from the runs timed next.
+        os.sync()
         run = _long_run(long, folder / "long", args.workers)
         print(
             f"(2) {run['frames']:.0f} frames of 64x64, {args.workers} workers, in a fresh process: "

@@ -548,3 +548,15 @@ def test_append_refuses_other_columns_or_no_results(tmp_path: Path) -> None:
         ResultsRecorder(recorder.folder, COLUMNS[:-1], {}, append=True)
     with pytest.raises(InvalidInputError, match="cannot append"):
         ResultsRecorder(tmp_path / "elsewhere", COLUMNS, {}, append=True)
+
+
+def test_put_many_takes_rows_formatted_elsewhere(tmp_path: Path) -> None:
+    values = np.arange(20.0).reshape(2, 10) / 3
+    text = recorders.format_rows([0, 1], [0.0, 0.01], values)
+    with ResultsRecorder(tmp_path / "out", COLUMNS, {}) as recorder:
+        recorder.put_many([0, 1], [0.0, 0.01], values, text=text)
+        with pytest.raises(InvalidInputError, match="holds 1 lines, not 2"):
+            recorder.put_many([2, 3], [0.0, 0.01], values, text=text.splitlines(True)[0])
+    results = read_results(recorder.folder)
+    np.testing.assert_array_equal(results["p1_u"], values[:, 0])
+    assert len(results) == 2

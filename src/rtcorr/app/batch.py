@@ -60,6 +60,7 @@ from rtcorr.io.recorders import (
     RESULTS_FILE,
     ResultsRecorder,
     _now,
+    format_rows,
     read_results,
 )
 from rtcorr.io.sources import FrameSequence, open_source
@@ -107,6 +108,7 @@ class _Rows:
     times: NDArray[np.float64]
     values: NDArray[np.float64]  # (rows, columns - 2), in the order of Tracker.columns
     messages: list[str]
+    text: str  # the rows as results.csv lines, formatted by the worker
 
 
 @dataclass
@@ -228,7 +230,8 @@ def _measure_chunk(job: _Job, start: int, stop: int, keep_from: int) -> _Rows:
         measure()
     messages += [str(warning.message) for warning in caught]
     keep = keep_from - start
-    return _Rows(keep_from, frames[keep:], times[keep:], values[keep:], messages)
+    frames, times, values = frames[keep:], times[keep:], values[keep:]
+    return _Rows(keep_from, frames, times, values, messages, format_rows(frames, times, values))
 
 
 def _chunks(first: int, total: int, chunk: int) -> Iterator[tuple[int, int, int]]:
@@ -723,7 +726,7 @@ def _measure(
             for message in rows.messages:
                 log.warning("%s", message)
             summary.messages += rows.messages
-            writer.put_many(rows.frames, rows.times, rows.values)
+            writer.put_many(rows.frames, rows.times, rows.values, text=rows.text)
             if table is not None:
                 table.append_rows(rows)
             if not summary.measured:

@@ -80,6 +80,7 @@ __all__ = [
     "Results",
     "ResultsFormatError",
     "ResultsRecorder",
+    "format_rows",
     "read_results",
 ]
 
@@ -266,6 +267,35 @@ class _Syncer:
             self._thread.join()
 
 
+def format_rows(frames: Any, times: Any, values: Any) -> str:
+    """Format rows as ``results.csv`` lines, as :meth:`ResultsRecorder.put` writes them.
+
+    Parameters
+    ----------
+    frames : array_like of int, shape (M,)
+        Frame indices.
+    times : array_like, shape (M,)
+        Time stamps in s.
+    values : array_like, shape (M, C - 2)
+        The other columns, in order.
+
+    Returns
+    -------
+    str
+        M lines, each ending in a line break.
+    """
+    # repr, as `put` writes each double: the shortest text that reads back exactly.
+    return "".join(
+        f"{frame},{time!r},{','.join(map(repr, row))}\n"
+        for frame, time, row in zip(
+            np.asarray(frames).tolist(),
+            np.asarray(times, dtype=np.float64).tolist(),
+            np.asarray(values, dtype=np.float64).tolist(),
+            strict=True,
+        )
+    )
+
+
 def _reopen(folder: Path, columns: tuple[str, ...]) -> tuple[IO[str], int]:
     """Open ``results.csv`` of `folder` for appending; return it and its rows."""
     path = folder / RESULTS_FILE
@@ -276,8 +306,7 @@ def _reopen(folder: Path, columns: tuple[str, ...]) -> tuple[IO[str], int]:
     header = data.split(b"\n", 1)[0].decode("utf-8", "replace").strip()
     if header.split(",") != list(columns):
         raise InvalidInputError(
-            f"cannot append to {path}: its columns {header.split(',')} are not "
-            f"{list(columns)}"
+            f"cannot append to {path}: its columns {header.split(',')} are not {list(columns)}"
         )
     # Drop a last line cut short (and the zero bytes of a power cut) before appending.
     end = data.rstrip(b"\0").rfind(b"\n") + 1
@@ -529,7 +558,7 @@ class ResultsRecorder:
             saved = self._save(index, array)
         self._syncer.written(saved)
 
-    def put_many(self, frames: Any, times: Any, values: Any) -> None:
+    def put_many(self, frames: Any, times: Any, values: Any, *, text: str | None = None) -> None:
         """Write a block of rows with one write: the batch engine's path.
 
         Parameters
@@ -540,6 +569,9 @@ class ResultsRecorder:
             Time stamps in s (NaN allowed).
         values : array_like, shape (M, C - 2)
             The other columns, in the recorder's order (:meth:`rtcorr.SampleBlock.values`).
+        text : str, optional
+            These rows as `format_rows` gives them, when a worker process formatted them
+            already (the batch engine's workers do, to spare the one process that writes).
 
         Raises
         ------
@@ -561,8 +593,10 @@ class ResultsRecorder:
         times = np.asarray(times, dtype=np.float64)
         values = np.asarray(values, dtype=np.float64)
         count = len(frames)
-        if frames.shape != (count,) or times.shape != (count,) or (
-            values.shape != (count, len(self.columns) - 2)
+        if (
+            frames.shape != (count,)
+            or times.shape != (count,)
+            or (values.shape != (count, len(self.columns) - 2))
         ):
             raise InvalidInputError(
                 f"put_many needs frames and times of shape (M,) and values of shape "
@@ -571,13 +605,12 @@ class ResultsRecorder:
             )
         if frames.dtype.kind not in "iu" or (count and frames.min() < 0):
             raise InvalidInputError(f"frame indices must be integers ≥ 0, got {frames!r}")
-        # repr, as `put` writes each double: the shortest text that reads back exactly.
-        text = "".join(
-            f"{frame},{time!r},{','.join(map(repr, row))}\n"
-            for frame, time, row in zip(
-                frames.tolist(), times.tolist(), values.tolist(), strict=True
+        if text is None:
+            text = format_rows(frames, times, values)
+        elif text.count("\n") != count:
+            raise InvalidInputError(
+                f"put_many: the text holds {text.count(chr(10))} lines, not {count}"
             )
-        )
         self._file.write(text)
         self._file.flush()
         self.rows += count
