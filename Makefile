@@ -36,6 +36,7 @@ bench: install  ## speed and accuracy against scikit-image, in the same run
 	$(BIN)/python benchmarks/bench_field.py
 	$(BIN)/python benchmarks/bench_batch.py
 	$(BIN)/python benchmarks/bench_gui.py
+	$(BIN)/python benchmarks/bench_camera.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache .hypothesis .import_linter_cache
