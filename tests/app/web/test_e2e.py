@@ -240,3 +240,41 @@ def test_closing_the_page_does_not_stop_the_measurement(gui, page, chromium: Pat
     again.wait_for_function(
         "document.querySelector('[data-testid=state]').textContent.startsWith('idle')"
     )
+
+
+def test_sigterm_ends_the_running_measurement_properly(tmp_path: Path, web_extra: None) -> None:
+    # A service manager stops with SIGTERM: the measurement must be closed, not cut.
+    import httpx
+
+    out = tmp_path / "data"
+    process = subprocess.Popen(
+        [str(Path(sys.executable).with_name("rtcorr")), "gui", SOURCE, "--port", "0",
+         "--no-browser", "--out", str(out)],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    assert process.stdout is not None
+    try:
+        url = None
+        while url is None:
+            line = process.stdout.readline()
+            assert line, "rtcorr gui ended before it served"
+            found = re.search(r"open (http://\S+)", line)
+            url = found.group(1) if found else None
+        httpx.post(url + "api/points", json={"name": "a", "x": 200, "y": 240}).raise_for_status()
+        httpx.post(url + "api/measurement/start").raise_for_status()
+        deadline = time.monotonic() + 20
+        while httpx.get(url + "api/measurement").json()["frames"] < 10:
+            assert time.monotonic() < deadline, "no frames measured"
+            time.sleep(0.1)
+        process.send_signal(signal.SIGTERM)
+        assert process.wait(timeout=20) == 0
+    finally:
+        if process.poll() is None:
+            process.kill()
+        rest = process.stdout.read()
+        process.stdout.close()
+    assert "last measurement in" in rest
+    (meta,) = out.glob("default/*/meta.json")
+    document = json.loads(meta.read_text())
+    assert document["status"] == "complete"
+    assert document["frames"] >= 10

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import secrets
+import signal
 import sys
 import threading
 import webbrowser
+from collections.abc import Iterator
 from pathlib import Path
 from typing import IO
 
@@ -25,6 +28,28 @@ def _graphical() -> bool:
     if sys.platform in ("darwin", "win32"):
         return True
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+@contextlib.contextmanager
+def _terminate_as_interrupt() -> Iterator[None]:
+    """Take SIGTERM (a service manager's stop) as Ctrl-C: the measurement ends properly.
+
+    uvicorn stops serving on SIGTERM, then raises it again for the handler it found:
+    without this one, the default would end the process before the running measurement's
+    ``meta.json`` records its end.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def run_gui(
@@ -65,7 +90,8 @@ def run_gui(
     Returns
     -------
     int
-        0 after Ctrl-C; 2 for bad input, with the reason on standard error.
+        0 after Ctrl-C or SIGTERM (a running measurement is ended first); 2 for bad
+        input, with the reason on standard error.
     """
     from rtcorr.app.web.server import is_loopback, serve
     from rtcorr.io.config import load_config
@@ -92,7 +118,7 @@ def run_gui(
         if open_browser and _graphical():
             threading.Thread(target=webbrowser.open, args=(url,), daemon=True).start()
 
-    with controller:
+    with controller, _terminate_as_interrupt():
         try:
             serve(controller, host=host, port=port, token=token, on_ready=ready)
         except GuiError as error:
