@@ -324,8 +324,8 @@ def _dask_results(
 
         # Dask's nanny sets MALLOC_TRIM_THRESHOLD_, which turns off glibc's adaptive
         # mmap threshold: each of the tracker's megabyte temporaries is then mapped and
-        # faulted in afresh, 20 % of a worker's time (measured). One BLAS thread a worker
-        # stays, as it should with a worker per core.
+        # faulted in afresh (measured: 6,200 frames/s a worker, 9,200 without). One BLAS
+        # thread a worker stays, as it should with a worker per core.
         environ = dict(dask.config.get("distributed.nanny.pre-spawn-environ", {}))
         environ.pop("MALLOC_TRIM_THRESHOLD_", None)
         with dask.config.set({"distributed.nanny.pre-spawn-environ": environ}):
