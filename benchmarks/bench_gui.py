@@ -14,7 +14,8 @@ extra, Playwright and Debian's ``/usr/bin/chromium``).
    the load drifts. The app with no page open is measured too: what remains of the cost
    with a page is the browser's own CPU time (some 0.15 to 0.35 of a core for the live
    view and the plots), which a machine with a core to spare does not feel.
-   Target: the app costs at most 10 %.
+   Target: the app costs at most 10 %. The page's live view at 2 frames/s (its *view fps*
+   choice) is measured as well.
 2. Latency: from the click on START to the first point drawn on the plots, measured in
    the page (``performance.now()``), on the live simulated specimen at 25 frames/s.
    Target: under 1 s.
@@ -111,7 +112,9 @@ def without_page(images: list[np.ndarray], out: Path) -> float:
         return status["frames"] / status["elapsed_s"]
 
 
-def with_page(images: list[np.ndarray], out: Path, playwright) -> tuple[float, int]:
+def with_page(
+    images: list[np.ndarray], out: Path, playwright, view_rate: str = "15"
+) -> tuple[float, int]:
     controller = Controller(MemorySequence(images, FRAMES, 100.0), out=out)
     browser = playwright.chromium.launch(executable_path=CHROMIUM, args=ARGS)
     try:
@@ -120,6 +123,7 @@ def with_page(images: list[np.ndarray], out: Path, playwright) -> tuple[float, i
             page = browser.new_page(viewport={"width": 1400, "height": 950})
             page.goto(server.url)
             page.wait_for_selector("[data-testid=live-view][data-frame]", state="attached")
+            page.select_option("[data-testid=view-rate]", view_rate)
             time.sleep(1.0)  # the page settles: plots drawn, previews flowing
             page.click("[data-testid=start]")
             page.wait_for_function("document.body.dataset.plotted === 'true'", timeout=30_000)
@@ -175,9 +179,11 @@ def main() -> int:
         try:
             # Interleaved rounds, medians: the machine is shared, its load drifts.
             bare_rates, app_rates, alone_rates, plotted = [bare(images, tmp / "bare")], [], [], 0
+            slow_rates = []
             for _ in range(ROUNDS):
                 rate, plotted = with_page(images, tmp / "gui", playwright)
                 app_rates.append(rate)
+                slow_rates.append(with_page(images, tmp / "slow", playwright, "2")[0])
                 alone_rates.append(without_page(images, tmp / "alone"))
                 bare_rates.append(bare(images, tmp / "bare"))
             times = latency(tmp / "latency", playwright)
@@ -191,6 +197,11 @@ def main() -> int:
     print(
         f"   web app with a page open:        median {app:7.1f} frames/s  "
         f"({', '.join(f'{r:.0f}' for r in app_rates)})"
+    )
+    slow = statistics.median(slow_rates)
+    print(
+        f"   page open, live view at 2 fps:   median {slow:7.1f} frames/s  "
+        f"({', '.join(f'{r:.0f}' for r in slow_rates)}; cost {100 * (1 - slow / reference):+.1f} %)"
     )
     alone = statistics.median(alone_rates)
     print(

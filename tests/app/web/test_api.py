@@ -281,3 +281,33 @@ def test_no_page_loads_scripts_from_elsewhere(client) -> None:
     page = client.get("/").text
     assert "http://" not in page
     assert "https://" not in page
+
+
+def _previews(ws, seconds: float) -> int:
+    """Count the preview frames the WebSocket brings in `seconds`."""
+    count, deadline = 0, time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        message = ws.receive()
+        if message.get("bytes"):
+            count += 1
+    return count
+
+
+def test_the_page_chooses_a_slower_live_view(client, controller: Controller) -> None:
+    # The stream moves (50 frames/s), so every tick has a new frame to show: at most
+    # PREVIEW_RATE a second, at most `fps` when the page asks for fewer.
+    from rtcorr.app.web.server import PREVIEW_RATE
+
+    view = {"type": "view", "x0": 0, "y0": 0, "x1": 320, "y1": 240, "width": 160, "height": 120}
+    with client.websocket_connect("/ws") as ws:
+        ws.send_json(view)
+        fast = _previews(ws, 2.0)
+        ws.send_json(view | {"fps": 1})
+        _previews(ws, 0.5)  # what was on its way
+        slow = _previews(ws, 3.0)
+        ws.send_json(view | {"fps": 0})  # refused: the last good rate stays
+        ignored = _previews(ws, 2.0)
+    assert fast <= 2.0 * PREVIEW_RATE + 1
+    assert fast >= 8  # the default is fast (about 15 a second, less on a loaded machine)
+    assert slow <= 4
+    assert ignored <= 3

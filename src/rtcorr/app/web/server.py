@@ -14,7 +14,9 @@ WebSocket ``/ws``
     ``{"type": "samples", "reset", ...}`` with the samples measured since the last one
     (`Controller.samples`; ``reset`` is true for a new measurement, whose history comes
     first). The page sends ``{"type": "view", "x0", "y0", "x1", "y1", "width",
-    "height"}`` to choose the region of the frame it shows and the size of its canvas.
+    "height", "fps"}`` to choose the region of the frame it shows, the size of its canvas
+    and, optionally, the live view's frames per second (at most `PREVIEW_RATE`: a page on
+    the measuring machine draws in the CPU the measurement needs).
 
 Authentication
     Bound to 127.0.0.1, no token is needed unless one is given. With a token, every
@@ -31,6 +33,7 @@ import json
 import logging
 import socket
 import threading
+import time
 from collections.abc import Awaitable, Callable, MutableMapping
 from http.cookies import SimpleCookie
 from importlib import resources
@@ -486,7 +489,7 @@ def create_app(controller: Controller, token: str | None = None) -> FastAPI:
     @app.websocket("/ws")
     async def live(websocket: WebSocket) -> None:
         await websocket.accept()
-        client: dict[str, Any] = {"view": View(), "frame": None}
+        client: dict[str, Any] = {"view": View(), "frame": None, "fps": PREVIEW_RATE, "sent": 0.0}
 
         async def listen() -> None:
             while True:
@@ -504,6 +507,10 @@ def create_app(controller: Controller, token: str | None = None) -> FastAPI:
                     except (KeyError, TypeError, ValueError):
                         continue
                     client["frame"] = None
+                    # A slower live view leaves a small machine's CPU to the measurement.
+                    fps = message.get("fps")
+                    if isinstance(fps, int | float) and 0 < fps <= PREVIEW_RATE:
+                        client["fps"] = float(fps)
 
         listener = asyncio.create_task(listen())
         number, since = 0, 0
@@ -513,9 +520,13 @@ def create_app(controller: Controller, token: str | None = None) -> FastAPI:
             while not listener.done():
                 # Cheap calls (a strided view, a few dicts) run inline: a thread hop per
                 # tick would cost the measuring thread more, in switches of the GIL.
-                data = controller.preview(client["view"], since=client["frame"])
+                now = time.monotonic()
+                data = None
+                if now - client["sent"] >= 1.0 / client["fps"] - 0.5 / PREVIEW_RATE:
+                    data = controller.preview(client["view"], since=client["frame"])
                 if data is not None:
                     client["frame"] = int.from_bytes(data[4:8], "little")
+                    client["sent"] = now
                     await websocket.send_bytes(data)
                 if tick % every == 0:
                     await websocket.send_json(_status(controller))

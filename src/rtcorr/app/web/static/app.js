@@ -25,6 +25,7 @@ const app = {
   drag: null,
   lastState: "idle",
   exaggeration: 1,
+  viewRate: 15,           // frames per second of the live view asked of the server
 };
 
 // -- REST -------------------------------------------------------------------------
@@ -142,6 +143,7 @@ function sendView() {
     type: "view", x0, y0, x1, y1,
     width: Math.max(1, Math.round(canvas.clientWidth * dpr)),
     height: Math.max(1, Math.round(canvas.clientHeight * dpr)),
+    fps: app.viewRate,
   });
   if ($("focus-zoom").checked) setFocusRegion();
 }
@@ -425,6 +427,11 @@ for (const b of document.querySelectorAll("[data-tool]")) b.addEventListener("cl
 $("zoom-in").addEventListener("click", () => zoom(1.25));
 $("zoom-out").addEventListener("click", () => zoom(0.8));
 $("zoom-fit").addEventListener("click", fit);
+$("view-rate").addEventListener("change", () => {
+  app.viewRate = parseFloat($("view-rate").value) || 15;
+  localStorage.setItem("rtcorr.viewRate", String(app.viewRate));
+  sendView();
+});
 $("exaggeration").addEventListener("input", () => {
   app.exaggeration = Math.max(1, parseFloat($("exaggeration").value) || 1);
   localStorage.setItem("rtcorr.exaggeration", String(app.exaggeration));
@@ -913,6 +920,11 @@ function connect() {
 async function main() {
   app.exaggeration = Math.max(1, parseFloat(localStorage.getItem("rtcorr.exaggeration")) || 1);
   $("exaggeration").value = app.exaggeration;
+  const rate = localStorage.getItem("rtcorr.viewRate");
+  if ([...$("view-rate").options].some((o) => o.value === rate)) {
+    app.viewRate = parseFloat(rate);
+    $("view-rate").value = rate;
+  }
   setTool("select");
   resize();
   new ResizeObserver(resize).observe(canvas.parentElement);
