@@ -3,6 +3,11 @@
 "use strict";
 
 const $ = (id) => document.getElementById(id);
+// Text set only when it changes: an unchanged text set again still costs a layout and a
+// repaint, five times a second, that the measurement pays for on a small machine.
+function setText(element, text) {
+  if (element.textContent !== text) element.textContent = text;
+}
 const canvas = $("live");
 const ctx = canvas.getContext("2d");
 const offscreen = document.createElement("canvas");
@@ -456,9 +461,27 @@ function fmt(value, digits = 4) {
   return value === null || value === undefined ? "—" : Number(value).toFixed(digits);
 }
 
+// The list's value cells by gauge name, so that new samples update text, not the list.
+let valueCells = {};
+
+function gaugeValue(kind, g, values, unit) {
+  if (kind === "point") {
+    return values ? `u ${fmt(values.u)} v ${fmt(values.v)} ${unit}` : `(${g.x.toFixed(1)}, ${g.y.toFixed(1)})`;
+  }
+  return values ? `ε ${fmt(values.strain, 6)}` : `${g.length_px.toFixed(1)} px`;
+}
+
+function renderValues() {
+  if (!app.state) return;
+  for (const [name, cell] of Object.entries(valueCells)) {
+    setText(cell.span, gaugeValue(cell.kind, cell.g, app.latest[name], app.state.unit));
+  }
+}
+
 function renderGauges() {
   const list = $("gauges");
   list.replaceChildren();
+  valueCells = {};
   if (!app.state) return;
   const unit = app.state.unit;
   const rows = [
@@ -477,13 +500,8 @@ function renderGauges() {
     name.textContent = g.name;
     const where = document.createElement("span");
     where.className = "value";
-    const values = app.latest[g.name];
-    if (kind === "point") {
-      where.textContent = values ? `u ${fmt(values.u)} v ${fmt(values.v)} ${unit}`
-        : `(${g.x.toFixed(1)}, ${g.y.toFixed(1)})`;
-    } else {
-      where.textContent = values ? `ε ${fmt(values.strain, 6)}` : `${g.length_px.toFixed(1)} px`;
-    }
+    where.textContent = gaugeValue(kind, g, app.latest[g.name], unit);
+    valueCells[g.name] = { span: where, kind, g };
     li.append(mark, name, where);
     li.addEventListener("click", () => select({ kind, id: g.id }));
     list.append(li);
@@ -611,9 +629,14 @@ function setFocusRegion() {
 }
 $("focus-zoom").addEventListener("change", setFocusRegion);
 
+let focusShown = "";
 function renderFocus(focus) {
-  $("focus-value").textContent = focus.mig === null ? "—" : focus.mig.toFixed(3);
-  $("focus-best").textContent = focus.best === null ? "" : `best ${focus.best.toFixed(3)}`;
+  setText($("focus-value"), focus.mig === null ? "—" : focus.mig.toFixed(3));
+  setText($("focus-best"), focus.best === null ? "" : `best ${focus.best.toFixed(3)}`);
+  // A new reading comes every second or two; the status, five times a second.
+  const key = `${focus.history.length}:${focus.history.length ? focus.history[focus.history.length - 1][1] : ""}`;
+  if (key === focusShown) return;
+  focusShown = key;
   const c = $("focus-history");
   const g = c.getContext("2d");
   g.clearRect(0, 0, c.width, c.height);
@@ -635,7 +658,7 @@ function renderFocus(focus) {
 
 let cameraShown = "";
 function renderCamera(source) {
-  const key = JSON.stringify(source);
+  const key = JSON.stringify({ ...source, frame: null });  // the frame index is not shown
   if (key === cameraShown) return;
   cameraShown = key;
   const rows = [
@@ -667,15 +690,15 @@ function renderStatus(message) {
   app.status = message;
   const m = message.measurement;
   const state = m.state || "idle";
-  $("state").textContent = state === "measuring" ? "measuring" : (m.status ? `idle (last: ${m.status})` : "idle");
-  $("state").className = state;
-  $("m-frames").textContent = m.frames || 0;
-  $("m-rate").textContent = m.rate ? m.rate.toFixed(1) : (m.mean_rate ? m.mean_rate.toFixed(1) : "—");
-  $("m-dropped").textContent = m.dropped || 0;
-  $("m-lag").textContent = m.lag_s === null || m.lag_s === undefined ? "—" : `${(m.lag_s * 1000).toFixed(0)} ms`;
-  $("m-elapsed").textContent = (m.elapsed_s || 0).toFixed(1);
-  $("m-folder").textContent = m.folder ? m.folder.split("/").slice(-2).join("/") : "";
-  $("m-folder").title = m.folder || "";
+  setText($("state"), state === "measuring" ? "measuring" : (m.status ? `idle (last: ${m.status})` : "idle"));
+  if ($("state").className !== state) $("state").className = state;
+  setText($("m-frames"), String(m.frames || 0));
+  setText($("m-rate"), m.rate ? m.rate.toFixed(1) : (m.mean_rate ? m.mean_rate.toFixed(1) : "—"));
+  setText($("m-dropped"), String(m.dropped || 0));
+  setText($("m-lag"), m.lag_s === null || m.lag_s === undefined ? "—" : `${(m.lag_s * 1000).toFixed(0)} ms`);
+  setText($("m-elapsed"), (m.elapsed_s || 0).toFixed(1));
+  setText($("m-folder"), m.folder ? m.folder.split("/").slice(-2).join("/") : "");
+  if ($("m-folder").title !== (m.folder || "")) $("m-folder").title = m.folder || "";
   $("start").disabled = state === "measuring";
   $("stop").disabled = state !== "measuring";
   // Gauges and settings are fixed while measuring (the server refuses changes too).
@@ -886,7 +909,7 @@ function takeSamples(batch) {
   if (measuring()) app.positions = batch.positions;
   for (const [name, p] of Object.entries(batch.points)) app.latest[name] = { u: p.u[last], v: p.v[last] };
   for (const [name, e] of Object.entries(batch.extensometers)) app.latest[name] = { strain: e.strain[last], extension: e.extension[last] };
-  renderGauges();
+  renderValues();
   redraw();
 }
 
