@@ -32,12 +32,14 @@ from pathlib import Path
 
 import numpy as np
 
+# The same in-memory source and ping-pong cycle as the measure benchmark (a sibling
+# script: this folder is first on the path when a benchmark runs).
+from bench_measure import MemorySequence, _ping_pong
 from rtcorr.app.session import Session
 from rtcorr.app.web.controller import Controller
 from rtcorr.app.web.server import LiveServer
 from rtcorr.core.synthetic import Harmonic, Specimen
 from rtcorr.io.config import merge, parse_extensometer, parse_point
-from rtcorr.io.sources import Frame, FrameSequence
 
 FRAMES = 3000
 ROUNDS = 3
@@ -55,38 +57,9 @@ ARGS = [
 ]
 
 
-class MemorySequence(FrameSequence):
-    """Frames held in memory, cycled to any length: a camera with no cost of its own."""
-
-    format_name = "memory"
-
-    def __init__(self, images: list[np.ndarray], length: int, fps: float) -> None:
-        self._images = images
-        self._length = length
-        self._source = "memory"
-        self._shape = images[0].shape
-        self._dtype = images[0].dtype
-        self._frame_rate = fps
-        self._bit_depth = 8
-        self._extra = {}
-
-    @classmethod
-    def probe(cls, source: str) -> str | None:
-        """Decline every path: this source is only made in memory."""
-        return "only made in memory"
-
-    def __len__(self) -> int:
-        return self._length
-
-    def _read(self, index: int) -> Frame:
-        image = self._images[index % len(self._images)]
-        return Frame(index=index, time=index / self._frame_rate, image=image)
-
-
 def _images() -> list[np.ndarray]:
     specimen = Specimen(SHAPE, motions=[Harmonic(amplitude_v=2.0, frequency=2.0)], fps=100.0)
-    images = [specimen.frame(k) for k in range(13)]
-    return images + images[-2:0:-1]
+    return _ping_pong([specimen.frame(k) for k in range(13)])
 
 
 CONFIG = merge(

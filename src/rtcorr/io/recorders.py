@@ -541,12 +541,7 @@ class ResultsRecorder:
             When the recorder is closed, or the background fsync failed (a full or lost
             disk).
         """
-        if self._closed:
-            raise RtcorrError(f"the recorder of {self.folder} is closed; open a new one")
-        if self._syncer.error is not None:
-            raise RtcorrError(
-                f"the results in {self.folder} could not be made durable: {self._syncer.error}"
-            ) from self._syncer.error
+        self._check_writable()
         line, index = self._line(row)
         save = image is not None and self._frames is not None
         array = self._check_image(image) if save else None
@@ -557,6 +552,14 @@ class ResultsRecorder:
         if array is not None:
             saved = self._save(index, array)
         self._syncer.written(saved)
+
+    def _check_writable(self) -> None:
+        if self._closed:
+            raise RtcorrError(f"the recorder of {self.folder} is closed; open a new one")
+        if self._syncer.error is not None:
+            raise RtcorrError(
+                f"the results in {self.folder} could not be made durable: {self._syncer.error}"
+            ) from self._syncer.error
 
     def put_many(self, frames: Any, times: Any, values: Any, *, text: str | None = None) -> None:
         """Write a block of rows with one write: the batch engine's path.
@@ -581,12 +584,7 @@ class ResultsRecorder:
         RtcorrError
             When the recorder is closed, or the background fsync failed.
         """
-        if self._closed:
-            raise RtcorrError(f"the recorder of {self.folder} is closed; open a new one")
-        if self._syncer.error is not None:
-            raise RtcorrError(
-                f"the results in {self.folder} could not be made durable: {self._syncer.error}"
-            ) from self._syncer.error
+        self._check_writable()
         if self._frame_at != 0 or self.columns[1] != "time_s":
             raise InvalidInputError("put_many needs the columns frame, time_s, ... in this order")
         frames = np.asarray(frames)

@@ -24,7 +24,13 @@ from typing import Any
 
 from rtcorr.core.errors import InvalidInputError
 
-__all__ = ["CameraSettingError", "Features", "apply_settings", "read_settings"]
+__all__ = [
+    "CameraSettingError",
+    "Features",
+    "apply_settings",
+    "read_settings",
+    "requested_settings",
+]
 
 EXPOSURE = ("ExposureTime", "ExposureTimeAbs")
 GAIN = ("Gain", "GainAbs")
@@ -163,6 +169,40 @@ def _set_integer(features: Features, setting: str, name: str, value: int) -> Non
         raise CameraSettingError(
             f"{features.where} refused {setting}: {name} = {value}: {exc}"
         ) from None
+
+
+def requested_settings(
+    *,
+    exposure_us: float | None,
+    gain_db: float | None,
+    frame_rate: float | None,
+    roi: Sequence[int] | None,
+    binning: int | None,
+    pixel_format: str | None,
+    auto_exposure: bool,
+    auto_gain: bool,
+    stabilisation: bool,
+    features: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Return the settings asked of a camera, as ``meta.json`` records them.
+
+    The form every camera source keeps before applying them (`apply_settings`) and
+    reading them back; ``features`` is left out when the driver has none.
+    """
+    requested: dict[str, Any] = {
+        "exposure_us": exposure_us,
+        "gain_db": gain_db,
+        "frame_rate": frame_rate,
+        "roi": None if roi is None else [int(v) for v in roi],
+        "binning": binning,
+        "pixel_format": pixel_format,
+        "auto_exposure": bool(auto_exposure),
+        "auto_gain": bool(auto_gain),
+        "stabilisation": bool(stabilisation),
+    }
+    if features is not None:
+        requested["features"] = dict(features)
+    return requested
 
 
 def apply_settings(features: Features, settings: Mapping[str, Any]) -> dict[str, Any]:

@@ -45,6 +45,7 @@ from rtcorr.io.sources._features import (
     Features,
     apply_settings,
     read_settings,
+    requested_settings,
     temperature,
 )
 from rtcorr.io.sources._grabber import (
@@ -254,18 +255,18 @@ auto_gain, stabilisation, features
         self._target = rest[1:].strip() or None if rest else None
         self._serial: str | None = None
         self._identity = f"GenICam camera {self._target or '(first found)'}"
-        self._requested = {
-            "exposure_us": exposure_us,
-            "gain_db": gain_db,
-            "frame_rate": frame_rate,
-            "roi": None if roi is None else [int(v) for v in roi],
-            "binning": binning,
-            "pixel_format": pixel_format,
-            "auto_exposure": bool(auto_exposure),
-            "auto_gain": bool(auto_gain),
-            "stabilisation": bool(stabilisation),
-            "features": dict(features or {}),
-        }
+        self._requested = requested_settings(
+            exposure_us=exposure_us,
+            gain_db=gain_db,
+            frame_rate=frame_rate,
+            roi=roi,
+            binning=binning,
+            pixel_format=pixel_format,
+            auto_exposure=auto_exposure,
+            auto_gain=auto_gain,
+            stabilisation=stabilisation,
+            features=features or {},
+        )
         self._device_lock = threading.RLock()
         self._harvester: Any = None
         self._acquirer: Any = None

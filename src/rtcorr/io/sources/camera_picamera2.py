@@ -39,7 +39,7 @@ import numpy as np
 
 from rtcorr.core.errors import InvalidInputError
 from rtcorr.io.sources._base import describe_exception, fspath
-from rtcorr.io.sources._features import CameraSettingError
+from rtcorr.io.sources._features import CameraSettingError, requested_settings
 from rtcorr.io.sources._grabber import CameraSource, DeviceLost, Grabbed
 from rtcorr.io.sources.errors import MissingDependencyError, SourceOpenError
 
@@ -154,17 +154,17 @@ auto_gain, stabilisation
         self._class = _picamera2()
         self._source = text
         self._identity = f"Raspberry Pi camera {self._number}"
-        self._requested = {
-            "exposure_us": exposure_us,
-            "gain_db": gain_db,
-            "frame_rate": frame_rate,
-            "roi": None if roi is None else [int(v) for v in roi],
-            "binning": binning,
-            "pixel_format": "Mono8",
-            "auto_exposure": bool(auto_exposure),
-            "auto_gain": bool(auto_gain),
-            "stabilisation": False,
-        }
+        self._requested = requested_settings(
+            exposure_us=exposure_us,
+            gain_db=gain_db,
+            frame_rate=frame_rate,
+            roi=roi,
+            binning=binning,
+            pixel_format="Mono8",
+            auto_exposure=auto_exposure,
+            auto_gain=auto_gain,
+            stabilisation=False,
+        )
         self._device_lock = threading.RLock()
         self._camera: Any = None
         self._last_temperature: float | None = None

@@ -40,6 +40,7 @@ from rtcorr.io.sources._features import (
     Features,
     apply_settings,
     read_settings,
+    requested_settings,
     temperature,
 )
 from rtcorr.io.sources._grabber import (
@@ -212,18 +213,18 @@ class PylonCamera(CameraSource):
         self._source = text
         self._serial = _serial_of(text)
         self._identity = f"pylon camera {self._serial or '(first found)'}"
-        self._requested = {
-            "exposure_us": exposure_us,
-            "gain_db": gain_db,
-            "frame_rate": frame_rate,
-            "roi": None if roi is None else [int(v) for v in roi],
-            "binning": binning,
-            "pixel_format": pixel_format,
-            "auto_exposure": bool(auto_exposure),
-            "auto_gain": bool(auto_gain),
-            "stabilisation": bool(stabilisation),
-            "features": dict(features or {}),
-        }
+        self._requested = requested_settings(
+            exposure_us=exposure_us,
+            gain_db=gain_db,
+            frame_rate=frame_rate,
+            roi=roi,
+            binning=binning,
+            pixel_format=pixel_format,
+            auto_exposure=auto_exposure,
+            auto_gain=auto_gain,
+            stabilisation=stabilisation,
+            features=features or {},
+        )
         self._device_lock = threading.RLock()
         self._camera: Any = None
         self._features: PylonFeatures | None = None
