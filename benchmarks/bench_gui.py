@@ -9,13 +9,12 @@ extra, Playwright and Debian's ``/usr/bin/chromium``).
    process and a real page open in headless Chromium, which draws the live view (15
    frames/s) and the live plots all along. The source is 640 × 480 px frames of the
    simulated specimen held in memory (a camera that costs nothing), one extensometer and
-   one point (3 subsets), N = 64, κ = 100, written to ``results.csv`` as always. Bare and
-   app runs alternate, three of each, and the medians are compared: on a shared machine
-   the load drifts. The app with no page open is measured too: what remains of the cost
-   with a page is the browser's own CPU time (some 0.15 to 0.35 of a core for the live
-   view and the plots), which a machine with a core to spare does not feel.
-   Target: the app costs at most 10 %. The page's live view at 2 frames/s (its *view fps*
-   choice) is measured as well.
+   one point (3 subsets), N = 64, κ = 100, written to ``results.csv`` as always. The
+   machine is shared and its speed drifts by tens of % within minutes, so each app run
+   is compared with the bare runs just before and after it, three rounds, and the
+   median of those costs is given. Measured: the page open at its default 15 frames/s
+   live view (target: costs at most 10 %), at 2 frames/s (its *view fps* choice), and
+   the app with no page open.
 2. Latency: from the click on START to the first point drawn on the plots, measured in
    the page (``performance.now()``), on the live simulated specimen at 25 frames/s.
    Target: under 1 s.
@@ -103,7 +102,10 @@ def with_page(
             while controller.measuring:
                 time.sleep(0.05)
             status = controller.measurement_status()
-            plotted = page.evaluate("document.getElementById('plot-points').data[0].x.length")
+            plotted = page.evaluate(
+                "document.getElementById('plots').data.find((d) => d.name === 'p1 u').x.length"
+            )
+            assert plotted > 0, "the page plotted nothing"
             return status["frames"] / status["elapsed_s"], plotted
     finally:
         browser.close()
@@ -146,45 +148,50 @@ def main() -> int:
         f"1. {FRAMES} frames of 640 × 480 px from memory, 1 extensometer + 1 point "
         "(3 subsets), N = 64, κ = 100, recorded"
     )
+    kinds = {
+        "page": "web app with a page open",
+        "slow": "page open, live view at 2 fps",
+        "alone": "web app, no page open",
+    }
+
+    def measure(kind: str, out: Path) -> float:
+        if kind == "alone":
+            return without_page(images, out)
+        return with_page(images, out, playwright, "2" if kind == "slow" else "15")[0]
+
+    runs: dict[str, list[tuple[float, float]]] = {kind: [] for kind in kinds}
     with tempfile.TemporaryDirectory() as folder:
         tmp = Path(folder)
         playwright = sync_playwright().start()
         try:
-            # Interleaved rounds, medians: the machine is shared, its load drifts.
-            bare_rates, app_rates, alone_rates, plotted = [bare(images, tmp / "bare")], [], [], 0
-            slow_rates = []
+            # The machine is shared and its speed drifts by tens of % within minutes: each
+            # app run is compared with the bare runs just before and after it.
+            before = bare(images, tmp / "bare")
+            bares = [before]
             for _ in range(ROUNDS):
-                rate, plotted = with_page(images, tmp / "gui", playwright)
-                app_rates.append(rate)
-                slow_rates.append(with_page(images, tmp / "slow", playwright, "2")[0])
-                alone_rates.append(without_page(images, tmp / "alone"))
-                bare_rates.append(bare(images, tmp / "bare"))
+                for kind in kinds:
+                    rate = measure(kind, tmp / kind)
+                    after = bare(images, tmp / "bare")
+                    bares.append(after)
+                    runs[kind].append((rate, rate / ((before + after) / 2)))
+                    before = after
             times = latency(tmp / "latency", playwright)
         finally:
             playwright.stop()
-    reference, app = statistics.median(bare_rates), statistics.median(app_rates)
     print(
-        f"   bare Session (as measure):       median {reference:7.1f} frames/s  "
-        f"({', '.join(f'{r:.0f}' for r in bare_rates)})"
+        f"   bare Session (as measure):       median {statistics.median(bares):7.1f} frames/s  "
+        f"({', '.join(f'{r:.0f}' for r in bares)})"
     )
+    for kind, label in kinds.items():
+        rates = [rate for rate, _ in runs[kind]]
+        costs = [100 * (1 - ratio) for _, ratio in runs[kind]]
+        print(
+            f"   {label + ':':33s} median {statistics.median(rates):7.1f} frames/s, cost "
+            f"{statistics.median(costs):+5.1f} % ({', '.join(f'{c:+.0f}' for c in costs)})"
+        )
     print(
-        f"   web app with a page open:        median {app:7.1f} frames/s  "
-        f"({', '.join(f'{r:.0f}' for r in app_rates)})"
-    )
-    slow = statistics.median(slow_rates)
-    print(
-        f"   page open, live view at 2 fps:   median {slow:7.1f} frames/s  "
-        f"({', '.join(f'{r:.0f}' for r in slow_rates)}; cost {100 * (1 - slow / reference):+.1f} %)"
-    )
-    alone = statistics.median(alone_rates)
-    print(
-        f"   web app, no page open:           median {alone:7.1f} frames/s  "
-        f"({', '.join(f'{r:.0f}' for r in alone_rates)})"
-    )
-    print(
-        f"   app / bare: {app / reference:.3f} (cost {100 * (1 - app / reference):+.1f} %); "
-        f"target: cost ≤ 10 %; the page plotted {plotted} points per trace; load average "
-        f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} cores"
+        "   cost: against the bare runs just before and after; target for the page open: "
+        f"≤ 10 %; load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores"
     )
     print("2. START → first plotted point, in the page, live specimen at 25 frames/s")
     print(

@@ -154,6 +154,17 @@ def test_a_measurement_by_clicks_against_the_truth(gui, page) -> None:
     ARTIFACTS.mkdir(exist_ok=True)
     page.screenshot(path=str(ARTIFACTS / "gui-measuring.png"))
     assert int(page.inner_text("[data-testid=frames]")) > 10
+    # One figure, three subplots: each extensometer in the extension and the strain plot,
+    # each point's u and v in the third, all redrawn while measuring.
+    traces = page.evaluate(
+        "document.getElementById('plots').data.map((d) => [d.name, d.xaxis, d.x.length])"
+    )
+    assert [(name, axis) for name, axis, _ in traces] == [
+        ("e1", "x"),
+        ("e1", "x2"),
+        *[(f"{p} {c}", "x3") for p in ("p1", "p2", "p3") for c in ("u", "v")],
+    ]
+    assert min(count for *_, count in traces) > 10
     page.click("[data-testid=stop]")
     page.wait_for_selector("[data-testid=download-csv]", timeout=10_000)
     with page.expect_download() as download:
@@ -234,7 +245,9 @@ def test_closing_the_page_does_not_stop_the_measurement(gui, page, chromium: Pat
     )
     again.wait_for_function("document.body.dataset.plotted === 'true'", timeout=10_000)
     # The plots show the history measured while no page was open.
-    points = again.evaluate("document.getElementById('plot-extension').data[0].x.length")
+    points = again.evaluate(
+        "document.getElementById('plots').data.find((d) => d.name === 'e1').x.length"
+    )
     assert points > 25
     again.click("[data-testid=stop]")
     again.wait_for_function(

@@ -10,8 +10,12 @@ function setText(element, text) {
 }
 const canvas = $("live");
 const ctx = canvas.getContext("2d");
-const offscreen = document.createElement("canvas");
-const offctx = offscreen.getContext("2d");
+// The live frame has a canvas of its own, at the preview's resolution, placed and scaled
+// by the compositor; the marks are drawn on a transparent canvas above it. A new frame
+// then costs one copy of its own pixels, not a redraw of the view at the screen's size
+// (which took the browser's main thread some 3 ms a frame, 15 times a second).
+const frameCanvas = $("frame");
+const frameCtx = frameCanvas.getContext("2d", { alpha: false });
 
 const app = {
   state: null,            // GET /api/state
@@ -182,14 +186,8 @@ function draw() {
   if (!app.view) return;
   const dpr = window.devicePixelRatio || 1;
   ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
-  ctx.fillStyle = "#000";
-  ctx.fillRect(0, 0, canvas.clientWidth, canvas.clientHeight);
-  const p = app.preview;
-  if (p) {
-    ctx.imageSmoothingEnabled = app.view.s * p.step < 2;
-    const [X, Y] = toCanvas(p.x0 - 0.5, p.y0 - 0.5);
-    ctx.drawImage(offscreen, X, Y, p.w * p.step * app.view.s, p.h * p.step * app.view.s);
-  }
+  ctx.clearRect(0, 0, canvas.clientWidth, canvas.clientHeight);
+  placeFrame();
   if (!app.state) return;
   const n = app.state.settings.subset;
   ctx.lineWidth = 1.5;
@@ -241,6 +239,21 @@ function colour(name) {
   return colours[name];
 }
 
+let frameBox = "";
+function placeFrame() {
+  const p = app.preview;
+  if (!p || !app.view) return;
+  const [X, Y] = toCanvas(p.x0 - 0.5, p.y0 - 0.5);
+  const k = p.step * app.view.s;  // css px per preview pixel
+  const box = `${X} ${Y} ${k}`;
+  if (box === frameBox) return;  // a style set, even unchanged, costs a restyle
+  frameBox = box;
+  frameCanvas.style.transform = `translate(${X}px, ${Y}px) scale(${k})`;
+  // Pixels shown as squares once they are two css px or more, smoothed below.
+  frameCanvas.classList.toggle("pixelated", k >= 2);
+  frameCanvas.hidden = false;
+}
+
 function showPreview(buffer) {
   const view = new DataView(buffer);
   const magic = String.fromCharCode(...new Uint8Array(buffer, 0, 4));
@@ -250,9 +263,9 @@ function showPreview(buffer) {
   const x0 = view.getUint16(20, true), y0 = view.getUint16(22, true);
   const step = view.getUint16(24, true);
   const grey = new Uint8Array(buffer, 28, w * h);
-  if (offscreen.width !== w || offscreen.height !== h || !app.pixels) {
-    offscreen.width = w; offscreen.height = h;
-    app.pixels = offctx.createImageData(w, h);
+  if (frameCanvas.width !== w || frameCanvas.height !== h || !app.pixels) {
+    frameCanvas.width = w; frameCanvas.height = h;
+    app.pixels = frameCtx.createImageData(w, h);
     app.rgba = new Uint32Array(app.pixels.data.buffer);
   }
   const image = app.pixels, rgba = app.rgba;
@@ -260,10 +273,10 @@ function showPreview(buffer) {
     const g = grey[i];
     rgba[i] = 0xff000000 | (g << 16) | (g << 8) | g;
   }
-  offctx.putImageData(image, 0, 0);
+  frameCtx.putImageData(image, 0, 0);
   app.preview = { x0, y0, step, w, h, index };
+  placeFrame();
   canvas.dataset.frame = String(index);
-  redraw();
 }
 
 // -- mouse and keys ---------------------------------------------------------------
@@ -766,60 +779,102 @@ async function loadResults() {
 
 // -- plots ------------------------------------------------------------------------
 
-const PLOTS = {
-  extension: { div: "plot-extension", title: "extension" },
-  strain: { div: "plot-strain", title: "strain" },
-  points: { div: "plot-points", title: "point displacements" },
-};
-let traces = { extension: [], strain: [], points: [] };  // per plot: [{gauge, label}]
+// One Plotly figure holds the three plots as subplots: Plotly lays a figure out afresh at
+// each redraw, some 15 ms of the browser's time on a small machine whatever the points,
+// so one figure costs a third of three.
+const PLOTS = [
+  { key: "extension", title: "extension" },
+  { key: "strain", title: "strain" },
+  { key: "points", title: "point displacements" },
+];
+const plotsDiv = $("plots");
+let traces = [];  // [{plot: 0..2, gauge, c?}], in the figure's order
+let series = [];  // per trace: {x: [], y: []}
+let plotUnit = "px";
+let stacked = null;  // subplots one above the other (a narrow window) or side by side
 
-function layout(title, unit) {
-  return {
-    title: { text: title, font: { size: 13 } },
+function plotLayout() {
+  const units = [plotUnit, "1", plotUnit];
+  const gap = stacked ? 0.16 : 0.06;
+  const layout = {
     margin: { l: 55, r: 10, t: 28, b: 36 },
     paper_bgcolor: "#1f2228", plot_bgcolor: "#16181c",
     font: { color: "#e4e6ea", size: 11 },
-    xaxis: { title: { text: "time (s)" }, gridcolor: "#333842", zeroline: false },
-    yaxis: { title: { text: unit }, gridcolor: "#333842", zerolinecolor: "#555" },
     showlegend: true,
-    legend: { x: 1, xanchor: "right", y: 1, bgcolor: "rgba(22,24,28,0.6)", font: { size: 10 } },
     uirevision: "keep",
+    annotations: [],
+  };
+  PLOTS.forEach((plot, i) => {
+    const n = i ? String(i + 1) : "";
+    // Side by side, each subplot owns a third of the width; stacked, a third of the height.
+    const lo = i / 3 + (i ? gap / 2 : 0), hi = (i + 1) / 3 - (i < 2 ? gap / 2 : 0);
+    const across = stacked ? [0, 1] : [lo, hi], down = stacked ? [1 - hi, 1 - lo] : [0, 1];
+    layout[`xaxis${n}`] = {
+      domain: across, anchor: `y${n}`, gridcolor: "#333842", zeroline: false,
+      title: { text: "time (s)", standoff: 4 },
+    };
+    layout[`yaxis${n}`] = {
+      domain: down, anchor: `x${n}`, gridcolor: "#333842", zerolinecolor: "#555",
+      title: { text: units[i], standoff: 4 },
+    };
+    layout[`legend${n}`] = {
+      x: across[1], xanchor: "right", y: down[1], yanchor: "top",
+      bgcolor: "rgba(22,24,28,0.6)", font: { size: 10 },
+    };
+    layout.annotations.push({
+      text: plot.title, showarrow: false, font: { size: 13 },
+      xref: "paper", yref: "paper", x: (across[0] + across[1]) / 2, y: down[1],
+      xanchor: "center", yanchor: "bottom",
+    });
+  });
+  return layout;
+}
+
+// Plotly's own colours, counted in each subplot, as three figures would have them.
+const COLOURS = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22", "#17becf"];
+
+function traceOf(plot, gauge, c, k) {
+  const n = plot ? String(plot + 1) : "";
+  const name = c ? `${gauge} ${c}` : gauge;
+  return {
+    x: [], y: [], name, mode: "lines", type: "scatter", line: { color: COLOURS[k % COLOURS.length] },
+    xaxis: `x${n}`, yaxis: `y${n}`, legend: `legend${n}`,
   };
 }
 
 function resetPlots(batch) {
-  const unit = batch.unit || "px";
+  plotUnit = batch.unit || "px";
   pending = null;
-  traces = { extension: [], strain: [], points: [] };
-  const data = { extension: [], strain: [], points: [] };
-  for (const name of Object.keys(batch.extensometers)) {
-    traces.extension.push({ gauge: name });
-    data.extension.push({ x: [], y: [], name, mode: "lines", type: "scatter" });
-    traces.strain.push({ gauge: name });
-    data.strain.push({ x: [], y: [], name, mode: "lines", type: "scatter" });
-  }
+  traces = [];
+  const data = [];
+  Object.keys(batch.extensometers).forEach((name, k) => {
+    for (const plot of [0, 1]) { traces.push({ plot, gauge: name }); data.push(traceOf(plot, name, null, k)); }
+  });
+  let k = 0;
   for (const name of Object.keys(batch.points)) {
-    for (const c of ["u", "v"]) {
-      traces.points.push({ gauge: name, c });
-      data.points.push({ x: [], y: [], name: `${name} ${c}`, mode: "lines", type: "scatter" });
-    }
+    for (const c of ["u", "v"]) { traces.push({ plot: 2, gauge: name, c }); data.push(traceOf(2, name, c, k++)); }
   }
-  series = {
-    extension: data.extension.map(() => ({ x: [], y: [] })),
-    strain: data.strain.map(() => ({ x: [], y: [] })),
-    points: data.points.map(() => ({ x: [], y: [] })),
-  };
-  const config = { displaylogo: false, responsive: true };
-  Plotly.react(PLOTS.extension.div, data.extension, layout("extension", unit), config);
-  Plotly.react(PLOTS.strain.div, data.strain, layout("strain", "1"), config);
-  Plotly.react(PLOTS.points.div, data.points, layout("point displacements", unit), config);
+  series = data.map(() => ({ x: [], y: [] }));
+  stacked = plotsDiv.clientWidth < 900;
+  plotsDiv.classList.toggle("stacked", stacked);
+  Plotly.react(plotsDiv, data, plotLayout(), { displaylogo: false, responsive: true });
   highlightPlots();
 }
 
-// The plots are redrawn at most PLOT_INTERVAL ms apart: each redraw costs the browser
-// tens of ms, and on a small machine the browser's time is the measurement's.
+// A narrow window stacks the subplots (the page's layout goes to one column there too).
+new ResizeObserver(() => {
+  if (stacked === null || stacked === plotsDiv.clientWidth < 900) return;
+  stacked = !stacked;
+  plotsDiv.classList.toggle("stacked", stacked);
+  Plotly.relayout(plotsDiv, plotLayout());
+}).observe(plotsDiv);
+
+// Redraws are PLOT_INTERVAL ms apart at least, and PLOT_SHARE times as long as the last
+// took: the plots take at most a sixth of the page's thread on whatever machine, and on
+// a small one that thread's core is the measurement's.
 const PLOT_INTERVAL = 330;
-let pending = null, plotTimer = null;
+const PLOT_SHARE = 6;
+let pending = null, plotTimer = null, plotCost = 0;
 
 function extend(batch) {
   if (!batch.t.length) return;
@@ -834,43 +889,37 @@ function extend(batch) {
     into.extension.push(...e.extension); into.strain.push(...e.strain);
   }
   if (!app.plotted) flushPlots();  // the first point at once
-  else if (!plotTimer) plotTimer = setTimeout(flushPlots, PLOT_INTERVAL);
+  else if (!plotTimer) plotTimer = setTimeout(flushPlots, Math.max(PLOT_INTERVAL, PLOT_SHARE * plotCost));
 }
 
-// Each trace keeps at most MAX_POINTS points: beyond, every other one is dropped, so the
-// whole measurement stays in view at a resolution that halves as it grows.
-const MAX_POINTS = 4000;
+// Each trace keeps at most MAX_POINTS points, some five per pixel of a subplot: beyond,
+// every other one is dropped, so the whole measurement stays in view at a resolution
+// that halves as it grows.
+const MAX_POINTS = 2000;
 let revision = 0;
-let series = { extension: [], strain: [], points: [] };  // per plot: [{x: [], y: []}]
 
 function flushPlots() {
   plotTimer = null;
   const batch = pending;
   pending = null;
-  if (!batch) return;
-  const pick = {
-    extension: (tr) => batch.extensometers[tr.gauge].extension,
-    strain: (tr) => batch.extensometers[tr.gauge].strain,
-    points: (tr) => batch.points[tr.gauge][tr.c],
-  };
-  for (const plot of Object.keys(traces)) {
-    const list = traces[plot];
-    if (!list.length) continue;
-    list.forEach((tr, i) => {
-      const s = series[plot][i];
-      s.x.push(...batch.t);
-      s.y.push(...pick[plot](tr));
-      if (s.x.length > MAX_POINTS) {
-        s.x = s.x.filter((_, k) => k % 2 === 0);
-        s.y = s.y.filter((_, k) => k % 2 === 0);
-      }
-    });
-    const div = $(PLOTS[plot].div);
-    // The arrays grow in place: datarevision tells Plotly that they changed.
-    const data = div.data.map((d, i) => ({ ...d, x: series[plot][i].x, y: series[plot][i].y }));
-    Plotly.react(div, data, { ...div.layout, datarevision: ++revision });
-  }
-  if (!app.plotted && traces.points.length) {
+  if (!batch || !traces.length) return;
+  const began = performance.now();
+  traces.forEach((tr, i) => {
+    const s = series[i];
+    const values = tr.plot === 2 ? batch.points[tr.gauge][tr.c]
+      : batch.extensometers[tr.gauge][tr.plot === 0 ? "extension" : "strain"];
+    s.x.push(...batch.t);
+    s.y.push(...values);
+    if (s.x.length > MAX_POINTS) {
+      s.x = s.x.filter((_, k) => k % 2 === 0);
+      s.y = s.y.filter((_, k) => k % 2 === 0);
+    }
+  });
+  // The arrays grow in place: datarevision tells Plotly that they changed.
+  const data = plotsDiv.data.map((d, i) => ({ ...d, x: series[i].x, y: series[i].y }));
+  Plotly.react(plotsDiv, data, { ...plotsDiv.layout, datarevision: ++revision });
+  plotCost = performance.now() - began;
+  if (!app.plotted && traces.some((tr) => tr.plot === 2)) {
     app.plotted = true;
     document.body.dataset.plotted = "true";
     if (app.startClicked !== null) {
@@ -882,21 +931,16 @@ function flushPlots() {
 
 function highlightPlots() {
   const name = findGauge(app.selected) ? findGauge(app.selected).name : null;
-  for (const plot of Object.keys(traces)) {
-    const list = traces[plot];
-    if (!list.length) continue;
-    const div = $(PLOTS[plot].div);
-    if (!div.data) continue;
-    Plotly.restyle(div, {
-      "line.width": list.map((tr) => (tr.gauge === name ? 3 : 1.5)),
-      opacity: list.map((tr) => (name === null || tr.gauge === name ? 1 : 0.35)),
-    });
-  }
+  if (!traces.length || !plotsDiv.data) return;
+  Plotly.restyle(plotsDiv, {
+    "line.width": traces.map((tr) => (tr.gauge === name ? 3 : 1.5)),
+    opacity: traces.map((tr) => (name === null || tr.gauge === name ? 1 : 0.35)),
+  });
 }
 
 function takeSamples(batch) {
   const named = Object.keys(batch.points).length + Object.keys(batch.extensometers).length;
-  const known = traces.extension.length + traces.points.length;
+  const known = traces.length;
   if (batch.reset || (named && !known)) {
     app.number = batch.number;
     app.plotted = false;
