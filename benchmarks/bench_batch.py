@@ -4,17 +4,21 @@
 128 x 128): frames/s end to end in this process and with a pool of 2 workers, peak
 Python memory of the parent (tracemalloc); (2) a 100,000-frame 64 x 64 MRAW measured in a
 fresh process: its peak RSS and its workers'; (3) Dask LocalCluster with 2 workers against
-1 worker on that long sequence, each in a fresh process too. (0) first: the tracker
-alone, frame by frame and in blocks.
+1 worker on that long sequence, each in a fresh process too, beside the machine's own
+ceiling: two independent one-process runs side by side against one alone, in rounds.
+(0) first: the tracker alone, frame by frame and in blocks.
 
 Run: python benchmarks/bench_batch.py [--frames 20000] [--long 100000] [--skimage 1000]
+[--rounds 3]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import resource
+import statistics
 import tempfile
 import time
 import tracemalloc
@@ -98,13 +102,14 @@ def watch():
             pss, rss = pss + info.pss, rss + info.rss
         peak["pss"], peak["rss"] = max(peak["pss"], pss / 2**20), max(peak["rss"], rss / 2**20)
 
-scheduler = sys.argv[4] if len(sys.argv) > 4 else None
+scheduler = sys.argv[4] if len(sys.argv) > 4 and sys.argv[4] != "-" else None
+frames = int(sys.argv[5]) if len(sys.argv) > 5 else None
 if scheduler is None:  # reading smaps costs CPU: the Dask runs are timed without it
     threading.Thread(target=watch, daemon=True).start()
 config = MeasurementConfig(subset=50, upsample=200, points=(Point("p", 32, 32),))
 start = time.perf_counter()
 summary = measure_batch(sys.argv[1], config=config, out=sys.argv[2], workers=int(sys.argv[3]),
-                        scheduler=scheduler, hdf5=True, progress=False)
+                        scheduler=scheduler, hdf5=True, progress=False, frames=frames)
 wall = time.perf_counter() - start
 done.set()
 print(json.dumps({"frames": summary.frames, "seconds": wall, "steady": summary.steady_rate,
@@ -112,21 +117,48 @@ print(json.dumps({"frames": summary.frames, "seconds": wall, "steady": summary.s
 """
 
 
-def _long_run(path: str, out: Path, workers: int, scheduler: str | None = None) -> dict[str, float]:
-    """`measure_batch` in a fresh process, as the command runs it: its own memory and time."""
-    import json
-    import subprocess
+def _long_command(
+    path: str, out: Path, workers: int, scheduler: str | None = None, frames: int | None = None
+) -> list[str]:
     import sys
 
-    command = [sys.executable, "-c", _LONG_RUN, path, str(out), str(workers)]
-    done = subprocess.run(
-        command + ([scheduler] if scheduler else []),
-        check=True,
-        capture_output=True,
-        text=True,
-    )
+    command = [sys.executable, "-c", _LONG_RUN, path, str(out), str(workers), scheduler or "-"]
+    return command + ([str(frames)] if frames else [])
+
+
+def _long_run(
+    path: str, out: Path, workers: int, scheduler: str | None = None, frames: int | None = None
+) -> dict[str, float]:
+    """`measure_batch` in a fresh process, as the command runs it: its own memory and time."""
+    import subprocess
+
+    command = _long_command(path, out, workers, scheduler, frames)
+    done = subprocess.run(command, check=True, capture_output=True, text=True)
     result: dict[str, float] = json.loads(done.stdout.strip().splitlines()[-1])
     return result
+
+
+def _pair_ceiling(path: str, folder: Path, frames: int) -> float:
+    """Throughput of two independent one-process runs side by side, over one run alone.
+
+    What two cores of this machine give for this work with nothing shared (no scheduler,
+    no parent): the ceiling of any two-worker figure. Steady rates, start excluded.
+    """
+    import subprocess
+
+    alone = _long_run(path, folder / "alone", 1, None, frames)["steady"]
+    runs = [
+        subprocess.Popen(
+            _long_command(path, folder / f"side{k}", 1, None, frames),
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        for k in (0, 1)
+    ]
+    together = sum(
+        json.loads(run.communicate()[0].strip().splitlines()[-1])["steady"] for run in runs
+    )
+    return float(together / alone)
 
 
 def _tracker_rates(path: str, frames: int = 2048) -> tuple[float, float]:
@@ -155,6 +187,7 @@ def main() -> None:
     parser.add_argument("--long", type=int, default=100_000)
     parser.add_argument("--skimage", type=int, default=1_000)
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--rounds", type=int, default=3, help="rounds of the Dask runs (3)")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
@@ -194,20 +227,34 @@ def main() -> None:
             f"{run['pss']:4.0f} MB PSS (sum of RSS, shared pages counted in each process: "
             f"{run['rss']:4.0f} MB; target < 500 MB)"
         )
-        rates, steady = {}, {}
-        for workers in (1, args.workers):
-            dask = _long_run(long, folder / f"dask{workers}", workers, "local")
-            rates[workers] = dask["frames"] / dask["seconds"]
-            steady[workers] = dask["steady"]
+        # The machine's speed drifts by tens of % within minutes: the runs of a round are
+        # compared with each other, and the median over the rounds is given.
+        ratios: dict[str, list[float]] = {"end": [], "steady": [], "ceiling": []}
+        for round_ in range(args.rounds):
+            rates, steady = {}, {}
+            for workers in (1, args.workers):
+                dask = _long_run(long, folder / f"dask{workers}-{round_}", workers, "local")
+                rates[workers] = dask["frames"] / dask["seconds"]
+                steady[workers] = dask["steady"]
+                print(
+                    f"(3) Dask LocalCluster, {workers} worker(s), the {args.long} frames of (2), "
+                    f"in a fresh process: {rates[workers]:8.0f} frames/s end to end; first rows "
+                    f"after {dask['first']:.1f} s (cluster and workers starting), "
+                    f"{steady[workers]:8.0f} frames/s from then on"
+                )
+            ratios["end"].append(rates[args.workers] / rates[1])
+            ratios["steady"].append(steady[args.workers] / steady[1])
+            ratios["ceiling"].append(_pair_ceiling(long, folder / f"pair{round_}", args.long // 2))
             print(
-                f"(3) Dask LocalCluster, {workers} worker(s), the {args.long} frames of (2), in a "
-                f"fresh process: {rates[workers]:8.0f} frames/s end to end; first rows after "
-                f"{dask['first']:.1f} s (cluster and workers starting), {steady[workers]:8.0f} "
-                "frames/s from then on"
+                f"    round {round_ + 1}: {args.workers} vs 1 worker {ratios['end'][-1]:.2f}x end "
+                f"to end, {ratios['steady'][-1]:.2f}x from the first rows on; two independent "
+                f"one-process runs side by side: {ratios['ceiling'][-1]:.2f}x one alone"
             )
+        end, steady_ratio, ceiling = (statistics.median(ratios[key]) for key in ratios)
         print(
-            f"    ratio {args.workers} vs 1: {rates[args.workers] / rates[1]:.2f}x end to end, "
-            f"{steady[args.workers] / steady[1]:.2f}x from the first rows on (target 1.7x)"
+            f"    median of {args.rounds} rounds: {end:.2f}x end to end, {steady_ratio:.2f}x from "
+            f"the first rows on (target 1.7x); the machine's ceiling for the work (two "
+            f"independent runs, nothing shared): {ceiling:.2f}x"
         )
 
 

@@ -328,7 +328,17 @@ def _dask_results(
         # thread a worker stays, as it should with a worker per core.
         environ = dict(dask.config.get("distributed.nanny.pre-spawn-environ", {}))
         environ.pop("MALLOC_TRIM_THRESHOLD_", None)
-        with dask.config.set({"distributed.nanny.pre-spawn-environ": environ}):
+        settings = {
+            "distributed.nanny.pre-spawn-environ": environ,
+            # The workers' statistical profiler samples the task's stack 100 times a
+            # second, for a dashboard that is not started.
+            "distributed.worker.profile.enabled": False,
+            # Chunks go to the workers as soon as they are submitted (`_IN_FLIGHT` a
+            # thread): queued on the scheduler instead, each waited for a round trip
+            # after the last, and the workers were busy 80 % of the time, not 90-95 %.
+            "distributed.scheduler.worker-saturation": math.inf,
+        }
+        with dask.config.set(settings):
             cluster = LocalCluster(
                 n_workers=workers,
                 threads_per_worker=1,
