@@ -807,7 +807,7 @@ function plotLayout() {
   PLOTS.forEach((plot, i) => {
     const n = i ? String(i + 1) : "";
     // Side by side, each subplot owns a third of the width; stacked, a third of the height.
-    const lo = i / 3 + (i ? gap / 2 : 0), hi = (i + 1) / 3 - (i < 2 ? gap / 2 : 0);
+    const size = (1 - 2 * gap) / 3, lo = i * (size + gap), hi = lo + size;
     const across = stacked ? [0, 1] : [lo, hi], down = stacked ? [1 - hi, 1 - lo] : [0, 1];
     layout[`xaxis${n}`] = {
       domain: across, anchor: `y${n}`, gridcolor: "#333842", zeroline: false,
