@@ -5,7 +5,8 @@
 Python memory of the parent (tracemalloc); (2) a 100,000-frame 64 x 64 MRAW measured in a
 fresh process: its peak RSS and its workers'; (3) Dask LocalCluster with 2 workers against
 1 worker on that long sequence, each in a fresh process too, beside the machine's own
-ceiling: two independent one-process runs side by side against one alone, in rounds.
+ceiling: two independent one-process runs side by side against one alone, in rounds; (4)
+the same 2 vs 1 on local clusters already running and warmed up.
 (0) first: the tracker alone, frame by frame and in blocks.
 
 Run: python benchmarks/bench_batch.py [--frames 20000] [--long 100000] [--skimage 1000]
@@ -115,6 +116,44 @@ done.set()
 print(json.dumps({"frames": summary.frames, "seconds": wall, "steady": summary.steady_rate,
                   "first": summary.first_chunk[0], **peak}))
 """
+
+
+_WARM_RUNS = """
+import json, shutil, sys, time
+from rtcorr.app.batch import _local_cluster, measure_batch
+from rtcorr.core.gauges import Point
+from rtcorr.io.config import MeasurementConfig
+
+if __name__ == "__main__":
+    path, out, rounds = sys.argv[1], sys.argv[2], int(sys.argv[3])
+    config = MeasurementConfig(subset=50, upsample=200, points=(Point("p", 32, 32),))
+    clusters = {workers: _local_cluster(workers) for workers in (1, 2)}
+
+    def rate(workers, frames=None):
+        shutil.rmtree(out, ignore_errors=True)
+        start = time.perf_counter()
+        summary = measure_batch(path, config=config, out=out, progress=False, hdf5=True,
+                                scheduler=clusters[workers].scheduler_address, frames=frames)
+        return summary.frames / (time.perf_counter() - start)
+
+    for workers in clusters:
+        rate(workers, 4096)  # the workers import what they need
+    ratios = [rate(2) / rate(1) for _ in range(rounds)]
+    for cluster in clusters.values():
+        cluster.close()
+    print(json.dumps(ratios))
+"""
+
+
+def _warm_ratios(path: str, out: Path, rounds: int) -> list[float]:
+    """2 vs 1 workers end to end on local clusters already running and warmed up."""
+    import subprocess
+    import sys
+
+    command = [sys.executable, "-c", _WARM_RUNS, path, str(out), str(rounds)]
+    done = subprocess.run(command, check=True, capture_output=True, text=True)
+    ratios: list[float] = json.loads(done.stdout.strip().splitlines()[-1])
+    return ratios
 
 
 def _long_command(
@@ -255,6 +294,12 @@ def main() -> None:
             f"    median of {args.rounds} rounds: {end:.2f}x end to end, {steady_ratio:.2f}x from "
             f"the first rows on (target 1.7x); the machine's ceiling for the work (two "
             f"independent runs, nothing shared): {ceiling:.2f}x"
+        )
+        warm = _warm_ratios(long, folder / "warm", args.rounds)
+        print(
+            f"(4) the same on local clusters already running (as `--scheduler ADDRESS` finds "
+            f"them), warmed up: 2 vs 1 workers {statistics.median(warm):.2f}x end to end "
+            f"({', '.join(f'{r:.2f}' for r in warm)})"
         )
 
 

@@ -309,42 +309,48 @@ def _results(
     yield from _dask_results(job, chunks, workers, scheduler)
 
 
+def _local_cluster(workers: int) -> Any:
+    """Start a Dask ``LocalCluster`` of `workers` one-thread processes, set for this engine."""
+    import dask
+    from dask.distributed import LocalCluster
+
+    # Dask's nanny sets MALLOC_TRIM_THRESHOLD_, which turns off glibc's adaptive
+    # mmap threshold: each of the tracker's megabyte temporaries is then mapped and
+    # faulted in afresh (measured: 6,200 frames/s a worker, 9,200 without). One BLAS
+    # thread a worker stays, as it should with a worker per core.
+    environ = dict(dask.config.get("distributed.nanny.pre-spawn-environ", {}))
+    environ.pop("MALLOC_TRIM_THRESHOLD_", None)
+    settings = {
+        "distributed.nanny.pre-spawn-environ": environ,
+        # The workers' statistical profiler samples the task's stack 100 times a
+        # second, for a dashboard that is not started.
+        "distributed.worker.profile.enabled": False,
+        # Chunks go to the workers as soon as they are submitted (`_IN_FLIGHT` a
+        # thread): queued on the scheduler instead, each waited for a round trip
+        # after the last, and the workers were busy 80 % of the time, not 90-95 %.
+        "distributed.scheduler.worker-saturation": math.inf,
+    }
+    with dask.config.set(settings):
+        return LocalCluster(
+            n_workers=workers,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=None,
+        )
+
+
 def _dask_results(
     job: _Job, chunks: list[tuple[int, int, int]], workers: int, scheduler: str
 ) -> Iterator[_Rows]:
     try:
-        from dask.distributed import Client, LocalCluster
+        from dask.distributed import Client
     except ImportError:  # pragma: no cover - dask is a dependency of the batch extra
         raise InvalidInputError(
             "a Dask scheduler needs dask.distributed: `pip install 'dask[distributed]'`"
         ) from None
     cluster = None
     if scheduler == "local":
-        import dask
-
-        # Dask's nanny sets MALLOC_TRIM_THRESHOLD_, which turns off glibc's adaptive
-        # mmap threshold: each of the tracker's megabyte temporaries is then mapped and
-        # faulted in afresh (measured: 6,200 frames/s a worker, 9,200 without). One BLAS
-        # thread a worker stays, as it should with a worker per core.
-        environ = dict(dask.config.get("distributed.nanny.pre-spawn-environ", {}))
-        environ.pop("MALLOC_TRIM_THRESHOLD_", None)
-        settings = {
-            "distributed.nanny.pre-spawn-environ": environ,
-            # The workers' statistical profiler samples the task's stack 100 times a
-            # second, for a dashboard that is not started.
-            "distributed.worker.profile.enabled": False,
-            # Chunks go to the workers as soon as they are submitted (`_IN_FLIGHT` a
-            # thread): queued on the scheduler instead, each waited for a round trip
-            # after the last, and the workers were busy 80 % of the time, not 90-95 %.
-            "distributed.scheduler.worker-saturation": math.inf,
-        }
-        with dask.config.set(settings):
-            cluster = LocalCluster(
-                n_workers=workers,
-                threads_per_worker=1,
-                processes=True,
-                dashboard_address=None,
-            )
+        cluster = _local_cluster(workers)
         client = Client(cluster)
     else:
         try:
