@@ -84,19 +84,24 @@ def without_page(images: list[np.ndarray], out: Path) -> float:
         return status["frames"] / status["elapsed_s"]
 
 
-def with_page(
-    images: list[np.ndarray], out: Path, playwright, view_rate: str = "15"
-) -> tuple[float, int]:
+def open_page(browser, url: str, view_rate: str | None = None):
+    """Open the app's page, with its live view at `view_rate` fps, and let it settle."""
+    page = browser.new_page(viewport={"width": 1400, "height": 950})
+    page.goto(url)
+    page.wait_for_selector("[data-testid=live-view][data-frame]", state="attached")
+    if view_rate is not None:
+        page.select_option("[data-testid=view-rate]", view_rate)
+    time.sleep(1.0)  # the page settles: plots drawn, previews flowing
+    return page
+
+
+def with_page(images: list[np.ndarray], out: Path, playwright, view_rate: str = "15") -> float:
     controller = Controller(MemorySequence(images, FRAMES, 100.0), out=out)
     browser = playwright.chromium.launch(executable_path=CHROMIUM, args=ARGS)
     try:
         with controller, LiveServer(controller, port=0) as server:
             controller.load_config(CONFIG)
-            page = browser.new_page(viewport={"width": 1400, "height": 950})
-            page.goto(server.url)
-            page.wait_for_selector("[data-testid=live-view][data-frame]", state="attached")
-            page.select_option("[data-testid=view-rate]", view_rate)
-            time.sleep(1.0)  # the page settles: plots drawn, previews flowing
+            page = open_page(browser, server.url, view_rate)
             page.click("[data-testid=start]")
             page.wait_for_function("document.body.dataset.plotted === 'true'", timeout=30_000)
             while controller.measuring:
@@ -106,7 +111,7 @@ def with_page(
                 "document.getElementById('plots').data.find((d) => d.name === 'p1 u').x.length"
             )
             assert plotted > 0, "the page plotted nothing"
-            return status["frames"] / status["elapsed_s"], plotted
+            return status["frames"] / status["elapsed_s"]
     finally:
         browser.close()
 
@@ -118,10 +123,7 @@ def latency(out: Path, playwright, trials: int = 5) -> list[float]:
     try:
         with Controller(source, out=out) as controller, LiveServer(controller, port=0) as server:
             controller.load_config(CONFIG)
-            page = browser.new_page(viewport={"width": 1400, "height": 950})
-            page.goto(server.url)
-            page.wait_for_selector("[data-testid=live-view][data-frame]", state="attached")
-            time.sleep(1.0)
+            page = open_page(browser, server.url)
             for _ in range(trials):
                 page.click("[data-testid=start]")
                 page.wait_for_function("document.body.dataset.firstPlotMs !== undefined")
@@ -157,7 +159,7 @@ def main() -> int:
     def measure(kind: str, out: Path) -> float:
         if kind == "alone":
             return without_page(images, out)
-        return with_page(images, out, playwright, "2" if kind == "slow" else "15")[0]
+        return with_page(images, out, playwright, "2" if kind == "slow" else "15")
 
     runs: dict[str, list[tuple[float, float]]] = {kind: [] for kind in kinds}
     with tempfile.TemporaryDirectory() as folder:

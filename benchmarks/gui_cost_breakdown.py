@@ -36,7 +36,7 @@ from typing import Any
 import psutil
 
 import bench_gui
-from bench_gui import ARGS, CHROMIUM, CONFIG, _images, bare
+from bench_gui import ARGS, CHROMIUM, CONFIG, _images, bare, open_page
 from bench_measure import MemorySequence
 from rtcorr.app.web.controller import Controller
 from rtcorr.app.web.server import LiveServer
@@ -95,14 +95,9 @@ def run(case: str, frames: int, images: list[Any], out: Path, playwright: Any) -
             time.sleep(1.5)
         elif name != "no-page":
             browser = playwright.chromium.launch(executable_path=CHROMIUM, args=ARGS)
-            page = browser.new_page(viewport={"width": 1400, "height": 950})
-            page.goto(server.url)
-            page.wait_for_selector("[data-testid=live-view][data-frame]", state="attached")
+            page = open_page(browser, server.url, fps or None)
             if SCRIPTS[name]:
                 page.evaluate(SCRIPTS[name])
-            if fps:
-                page.select_option("[data-testid=view-rate]", fps)
-            time.sleep(1.0)
             watched = [p for p in psutil.Process().children(recursive=True) if "chrom" in p.name()]
             for process in watched:
                 for thread in process.threads():

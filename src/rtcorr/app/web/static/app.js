@@ -792,6 +792,7 @@ let traces = [];  // [{plot: 0..2, gauge, c?}], in the figure's order
 let series = [];  // per trace: {x: [], y: []}
 let plotUnit = "px";
 let stacked = null;  // subplots one above the other (a narrow window) or side by side
+const narrow = () => plotsDiv.clientWidth < 900;
 
 function plotLayout() {
   const units = [plotUnit, "1", plotUnit];
@@ -855,7 +856,7 @@ function resetPlots(batch) {
     for (const c of ["u", "v"]) { traces.push({ plot: 2, gauge: name, c }); data.push(traceOf(2, name, c, k++)); }
   }
   series = data.map(() => ({ x: [], y: [] }));
-  stacked = plotsDiv.clientWidth < 900;
+  stacked = narrow();
   plotsDiv.classList.toggle("stacked", stacked);
   Plotly.react(plotsDiv, data, plotLayout(), { displaylogo: false, responsive: true });
   highlightPlots();
@@ -863,7 +864,7 @@ function resetPlots(batch) {
 
 // A narrow window stacks the subplots (the page's layout goes to one column there too).
 new ResizeObserver(() => {
-  if (stacked === null || stacked === plotsDiv.clientWidth < 900) return;
+  if (stacked === null || stacked === narrow()) return;
   stacked = !stacked;
   plotsDiv.classList.toggle("stacked", stacked);
   Plotly.relayout(plotsDiv, plotLayout());
