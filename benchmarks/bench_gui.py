@@ -6,30 +6,47 @@ extra, Playwright and Debian's ``/usr/bin/chromium``).
 1. Measurement rate: the same source and settings measured (a) by a bare
    :class:`rtcorr.app.session.Session`, as ``rtcorr measure`` does, and (b) through the
    web app: its acquisition thread, the feed, the session, the uvicorn server in the same
-   process and a real page open in headless Chromium, which draws the live view (15
-   frames/s) and the live plots all along. The source is 640 × 480 px frames of the
-   simulated specimen held in memory (a camera that costs nothing), one extensometer and
-   one point (3 subsets), N = 64, κ = 100, written to ``results.csv`` as always. The
-   machine is shared and its speed drifts by tens of % within minutes, so each app run
-   is compared with the bare runs just before and after it, three rounds, and the
-   median of those costs is given. Measured: the page open at its default 15 frames/s
-   live view (target: costs at most 10 %), at 2 frames/s (its *view fps* choice), and
-   the app with no page open.
-2. Latency: from the click on START to the first point drawn on the plots, measured in
+   process and a real page open in headless Chromium, which draws the live view and the
+   live plots all along. The source is 640 × 480 px frames of the simulated specimen
+   held in memory (a camera that costs nothing), one extensometer and one point (3
+   subsets), N = 64, κ = 100, written to ``results.csv`` as always. The machine is shared
+   and its speed drifts by tens of % within minutes, so each app run is compared with the
+   bare runs just before and after it, three rounds, and the median of those costs is
+   given. Measured: the page open at its default 15 frames/s live view (target: costs at
+   most 10 %), at 2 frames/s (its *view fps* choice), the app with no page open, and the
+   page driven by Playwright as the end-to-end tests drive it.
+
+   The page is opened as a user opens it: Chromium is started on its address, and a
+   DevTools client (Playwright, over ``--remote-debugging-port``) attaches only to wait
+   for the live view and set the view rate, then detaches before START, and attaches
+   again after STOP to check that the page drew frames and plotted points. A DevTools
+   client attached during the measurement is not what a user has: Playwright enables
+   the Network domain, so Chromium sends it every WebSocket message, base64-encoded —
+   the live view's 4.6 MB/s — and that costs the machine more than the page does.
+2. The page's own cost, precisely: one long measurement through the app, with the page's
+   browser stopped (``SIGSTOP``) and resumed (``SIGCONT``) every few seconds; the rate in
+   each window with the page running against the windows with it stopped beside it.
+3. Latency: from the click on START to the first point drawn on the plots, measured in
    the page (``performance.now()``), on the live simulated specimen at 25 frames/s.
    Target: under 1 s.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
+import signal
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+import psutil
 
 # The same in-memory source and ping-pong cycle as the measure benchmark (a sibling
 # script: this folder is first on the path when a benchmark runs).
@@ -40,7 +57,7 @@ from rtcorr.app.web.server import LiveServer
 from rtcorr.core.synthetic import Harmonic, Specimen
 from rtcorr.io.config import merge, parse_extensometer, parse_point
 
-FRAMES = 3000
+FRAMES = 6000
 ROUNDS = 3
 SHAPE = (480, 640)
 CHROMIUM = "/usr/bin/chromium"
@@ -93,6 +110,146 @@ def open_page(browser, url: str, view_rate: str | None = None):
         page.select_option("[data-testid=view-rate]", view_rate)
     time.sleep(1.0)  # the page settles: plots drawn, previews flowing
     return page
+
+
+class UserBrowser:
+    """Chromium opened on the app's page as a user opens it: no DevTools client attached.
+
+    Playwright attaches over ``--remote-debugging-port`` only for `attached` blocks (to
+    wait for the live view, set the view rate, check what was drawn), and detaches at
+    their end; the page stays open and runs on its own in between.
+    """
+
+    #: The window whose page is 1400 × 950 CSS px, the viewport of `open_page`.
+    WINDOW = "--window-size=1400,1093"
+
+    def __init__(self, playwright: Any, url: str, view_rate: str | None = None) -> None:
+        self._playwright = playwright
+        self._profile = tempfile.TemporaryDirectory(ignore_cleanup_errors=True)
+        profile = Path(self._profile.name)
+        self.process = subprocess.Popen(
+            [
+                CHROMIUM,
+                *ARGS,
+                f"--user-data-dir={profile}",
+                self.WINDOW,
+                "--remote-debugging-port=0",
+                url,
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            start_new_session=True,  # its process group: closed at once, all of it
+        )
+        port_file = profile / "DevToolsActivePort"
+        deadline = time.monotonic() + 30
+        while not (port_file.is_file() and port_file.read_text().strip()):
+            if time.monotonic() > deadline or self.process.poll() is not None:
+                self.close()
+                raise RuntimeError("Chromium did not open its DevTools port")
+            time.sleep(0.05)
+        self._endpoint = f"http://127.0.0.1:{port_file.read_text().split()[0]}"
+        with self.attached() as page:
+            page.wait_for_selector("[data-testid=live-view][data-frame]", state="attached")
+            if view_rate is not None:
+                page.select_option("[data-testid=view-rate]", view_rate)
+            size = page.evaluate("[innerWidth, innerHeight]")
+            assert size == [1400, 950], f"the page is {size} CSS px, not 1400 × 950"
+        time.sleep(1.0)  # the page settles: plots drawn, previews flowing
+
+    @contextlib.contextmanager
+    def attached(self) -> Iterator[Any]:
+        """Attach a DevTools client; yield the app's page; detach, leaving it open."""
+        browser = self._playwright.chromium.connect_over_cdp(self._endpoint)
+        try:
+            yield browser.contexts[0].pages[0]
+        finally:
+            browser.close()  # a connected browser: disconnects only
+
+    def processes(self) -> list[psutil.Process]:
+        """Return the browser's processes, for their CPU time and to stop and resume them."""
+        root = psutil.Process(self.process.pid)
+        return [root, *root.children(recursive=True)]
+
+    def check_drawn(self) -> None:
+        """Fail unless the page drew full-resolution frames and plotted points."""
+        with self.attached() as page:
+            drawn = page.evaluate(
+                "[document.getElementById('plots').data.find((d) => d.name === 'p1 u').x.length,"
+                " frameCanvas.width, frameCanvas.height]"
+            )
+        assert drawn[0] > 0, "the page plotted nothing"
+        assert drawn[1:] == [SHAPE[1], SHAPE[0]], f"the live view drew {drawn[1:]} px frames"
+
+    def close(self) -> None:
+        """Kill the browser, all its processes, and remove its profile."""
+        processes = self.processes() if self.process.poll() is None else []
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(self.process.pid, signal.SIGKILL)
+        self.process.wait()
+        psutil.wait_procs(processes, timeout=10)
+        self._profile.cleanup()
+
+
+def with_user_page(
+    images: list[np.ndarray], out: Path, playwright: Any, view_rate: str = "15"
+) -> float:
+    controller = Controller(MemorySequence(images, FRAMES, 100.0), out=out)
+    with controller, LiveServer(controller, port=0) as server:
+        controller.load_config(CONFIG)
+        browser = UserBrowser(playwright, server.url, view_rate)
+        try:
+            controller.start_measurement()
+            while controller.measuring:
+                time.sleep(0.05)
+            status = controller.measurement_status()
+            browser.check_drawn()
+        finally:
+            browser.close()
+        return status["frames"] / status["elapsed_s"]
+
+
+def alternating(
+    images: list[np.ndarray], out: Path, playwright: Any, pairs: int = 8, window: float = 3.0
+) -> tuple[list[float], float]:
+    """Return the page's costs, window by window, and the CPU its browser took (cores)."""
+    controller = Controller(MemorySequence(images, 10**8, 100.0), out=out)
+    with controller, LiveServer(controller, port=0) as server:
+        controller.load_config(CONFIG)
+        browser = UserBrowser(playwright, server.url)
+        rates, busy = [], []
+        try:
+            controller.start_measurement()
+            time.sleep(1.0)
+            for k in range(2 * pairs + 1):
+                running = k % 2 == 1
+                processes = browser.processes()
+                for process in processes:
+                    process.send_signal(signal.SIGCONT if running else signal.SIGSTOP)
+                time.sleep(0.7)  # a resumed page catches up with what was queued for it
+                frames, began, cpu = controller.progress()[1], time.monotonic(), _cpu(processes)
+                time.sleep(window)
+                seconds = time.monotonic() - began
+                rates.append((controller.progress()[1] - frames) / seconds)
+                if running:
+                    busy.append((_cpu(processes) - cpu) / seconds)
+            for process in browser.processes():
+                process.send_signal(signal.SIGCONT)
+            controller.stop_measurement()
+            browser.check_drawn()
+        finally:
+            browser.close()
+    # Each window with the page running against the stopped windows on either side.
+    costs = [1 - rates[k] / ((rates[k - 1] + rates[k + 1]) / 2) for k in range(1, len(rates), 2)]
+    return [100 * cost for cost in costs], statistics.median(busy)
+
+
+def _cpu(processes: list[psutil.Process]) -> float:
+    total = 0.0
+    for process in processes:
+        with contextlib.suppress(psutil.Error):
+            times = process.cpu_times()
+            total += times.user + times.system
+    return total
 
 
 def with_page(images: list[np.ndarray], out: Path, playwright, view_rate: str = "15") -> float:
@@ -154,12 +311,15 @@ def main() -> int:
         "page": "web app with a page open",
         "slow": "page open, live view at 2 fps",
         "alone": "web app, no page open",
+        "driven": "page driven by Playwright",
     }
 
     def measure(kind: str, out: Path) -> float:
         if kind == "alone":
             return without_page(images, out)
-        return with_page(images, out, playwright, "2" if kind == "slow" else "15")
+        if kind == "driven":
+            return with_page(images, out, playwright)
+        return with_user_page(images, out, playwright, "2" if kind == "slow" else "15")
 
     runs: dict[str, list[tuple[float, float]]] = {kind: [] for kind in kinds}
     with tempfile.TemporaryDirectory() as folder:
@@ -177,6 +337,7 @@ def main() -> int:
                     bares.append(after)
                     runs[kind].append((rate, rate / ((before + after) / 2)))
                     before = after
+            windows, busy = alternating(images, tmp / "alternating", playwright)
             times = latency(tmp / "latency", playwright)
         finally:
             playwright.stop()
@@ -195,7 +356,17 @@ def main() -> int:
         "   cost: against the bare runs just before and after; target for the page open: "
         f"≤ 10 %; load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores"
     )
-    print("2. START → first plotted point, in the page, live specimen at 25 frames/s")
+    print(
+        "   (the page as a user opens it: no DevTools client attached while measuring; "
+        "driven by Playwright, the end-to-end tests' way, Chromium sends it every message)"
+    )
+    print("2. the page's browser stopped and resumed every 3 s during one measurement")
+    print(
+        f"   cost of the page running: median {statistics.median(windows):+5.1f} % over "
+        f"{len(windows)} windows ({', '.join(f'{c:+.0f}' for c in windows)}); "
+        f"its browser took {busy:.2f} core"
+    )
+    print("3. START → first plotted point, in the page, live specimen at 25 frames/s")
     print(
         f"   median {statistics.median(times):.0f} ms, max {max(times):.0f} ms over "
         f"{len(times)} starts ({', '.join(f'{t:.0f}' for t in times)}); target < 1000 ms"

@@ -7,7 +7,9 @@ through the app is compared with the bare ``Session`` runs just before and after
 
 Cases (all by default):
 
-- ``page``: the page as it is; ``page@2``: with its live view at 2 frames/s;
+- ``page``: the page as it is, opened as a user opens it (``bench_gui.UserBrowser``: no
+  DevTools client attached while measuring); ``page@2``: with its live view at 2
+  frames/s; ``driven``: the page driven by Playwright, as the end-to-end tests drive it;
 - ``no-plots``, ``no-status``, ``preview-only``, ``nothing``: the page with its plot
   redraws, its status updates, everything but the live view, or all of its drawing
   replaced by no-ops (the messages still come and are parsed);
@@ -36,7 +38,7 @@ from typing import Any
 import psutil
 
 import bench_gui
-from bench_gui import ARGS, CHROMIUM, CONFIG, _images, bare, open_page
+from bench_gui import ARGS, CHROMIUM, CONFIG, UserBrowser, _images, bare, open_page
 from bench_measure import MemorySequence
 from rtcorr.app.web.controller import Controller
 from rtcorr.app.web.server import LiveServer
@@ -54,7 +56,7 @@ SCRIPTS = {
     "pinned": "",
     "niced": "",
 }
-CASES = [*SCRIPTS, "page@2", "client", "no-page"]
+CASES = [*SCRIPTS, "page@2", "driven", "client", "no-page"]
 
 CLIENT = """
 import asyncio, json, sys, websockets
@@ -85,7 +87,7 @@ def run(case: str, frames: int, images: list[Any], out: Path, playwright: Any) -
     """Measure through the app with `case`; return (frames/s, browser cores, our cores)."""
     name, _, fps = case.partition("@")
     controller = Controller(MemorySequence(images, frames, 100.0), out=out)
-    browser, client, watched = None, None, []
+    browser, driven, client, watched = None, None, None, []
     with controller, LiveServer(controller, port=0) as server:
         controller.load_config(CONFIG)
         if name == "client":
@@ -93,12 +95,16 @@ def run(case: str, frames: int, images: list[Any], out: Path, playwright: Any) -
             client = subprocess.Popen([sys.executable, "-c", CLIENT, url])
             watched = [psutil.Process(client.pid)]
             time.sleep(1.5)
-        elif name != "no-page":
-            browser = playwright.chromium.launch(executable_path=CHROMIUM, args=ARGS)
-            page = open_page(browser, server.url, fps or None)
-            if SCRIPTS[name]:
-                page.evaluate(SCRIPTS[name])
+        elif name == "driven":
+            driven = playwright.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+            open_page(driven, server.url, fps or None)
             watched = [p for p in psutil.Process().children(recursive=True) if "chrom" in p.name()]
+        elif name != "no-page":
+            browser = UserBrowser(playwright, server.url, fps or None)
+            if SCRIPTS[name]:
+                with browser.attached() as page:
+                    page.evaluate(SCRIPTS[name])
+            watched = browser.processes()
             for process in watched:
                 for thread in process.threads():
                     if name == "pinned":
@@ -126,6 +132,8 @@ def run(case: str, frames: int, images: list[Any], out: Path, playwright: Any) -
             client.wait()
         if browser is not None:
             browser.close()
+        if driven is not None:
+            driven.close()
     return result
 
 
