@@ -22,7 +22,7 @@ extra, Playwright and Debian's ``/usr/bin/chromium``).
    again after STOP to check that the page drew frames and plotted points. A DevTools
    client attached during the measurement is not what a user has: Playwright enables
    the Network domain, so Chromium sends it every WebSocket message, base64-encoded —
-   the live view's 4.6 MB/s — and that costs the machine more than the page does.
+   the live view's 4.6 MB/s — which adds to what the page costs (the ``driven`` row).
 2. The page's own cost, precisely: one long measurement through the app, with the page's
    browser stopped (``SIGSTOP``) and resumed (``SIGCONT``) every few seconds; the rate in
    each window with the page running against the windows with it stopped beside it.
