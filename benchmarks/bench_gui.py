@@ -244,6 +244,7 @@ def alternating(
 
 
 def _cpu(processes: list[psutil.Process]) -> float:
+    """Return the CPU seconds the processes have taken, those gone since counting none."""
     total = 0.0
     for process in processes:
         with contextlib.suppress(psutil.Error):

@@ -38,7 +38,7 @@ from typing import Any
 import psutil
 
 import bench_gui
-from bench_gui import ARGS, CHROMIUM, CONFIG, UserBrowser, _images, bare, open_page
+from bench_gui import ARGS, CHROMIUM, CONFIG, UserBrowser, _cpu, _images, bare, open_page
 from bench_measure import MemorySequence
 from rtcorr.app.web.controller import Controller
 from rtcorr.app.web.server import LiveServer
@@ -70,17 +70,6 @@ async def main():
                 json.loads(message)
 asyncio.run(main())
 """
-
-
-def _cpu(processes: list[psutil.Process]) -> float:
-    total = 0.0
-    for process in processes:
-        try:
-            times = process.cpu_times()
-        except psutil.Error:
-            continue
-        total += times.user + times.system
-    return total
 
 
 def run(case: str, frames: int, images: list[Any], out: Path, playwright: Any) -> tuple[float, ...]:
