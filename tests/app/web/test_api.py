@@ -311,3 +311,36 @@ def test_the_page_chooses_a_slower_live_view(client, controller: Controller) -> 
     assert fast >= 8  # the default is fast (about 15 a second, less on a loaded machine)
     assert slow <= 4
     assert ignored <= 3
+
+
+def test_a_slower_live_view_ticks_slower_and_keeps_the_status_rate(
+    client, controller: Controller
+) -> None:
+    # The server's loop ticks as slowly as the live view allows (each tick costs the
+    # measuring thread), but the status still comes about STATUS_RATE times a second.
+    from rtcorr.app.web.server import STATUS_RATE
+
+    ticks = []
+    progress = controller.progress
+
+    def counted() -> tuple[int, int]:  # the loop polls it once a tick
+        ticks.append(time.monotonic())
+        return progress()
+
+    controller.progress = counted  # type: ignore[method-assign]
+    view = {"type": "view", "x0": 0, "y0": 0, "x1": 320, "y1": 240, "width": 160, "height": 120}
+    with client.websocket_connect("/ws") as ws:
+        ws.send_json(view | {"fps": 1})
+        _previews(ws, 0.5)  # what was on its way
+        ticks.clear()
+        previews = statuses = 0
+        deadline = time.monotonic() + 3.0
+        while time.monotonic() < deadline:
+            message = ws.receive()
+            if message.get("bytes"):
+                previews += 1
+            elif '"status"' in (message.get("text") or ""):
+                statuses += 1
+    assert previews <= 4
+    assert 0.6 * 3.0 * STATUS_RATE <= statuses <= 1.4 * 3.0 * STATUS_RATE
+    assert len(ticks) <= 1.4 * 3.0 * STATUS_RATE  # not the 15 a second of a fast view

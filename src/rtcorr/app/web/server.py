@@ -9,7 +9,7 @@ editing while measuring), 422 for a bad value, 401 without the token.
 WebSocket ``/ws``
     The server pushes, to each page, binary preview frames (at most `PREVIEW_RATE` a
     second and only when the frame changed: `~rtcorr.app.web.controller.PREVIEW_HEADER`
-    then 8-bit pixels) and, `STATUS_RATE` times a second, two JSON messages:
+    then 8-bit pixels) and, about `STATUS_RATE` times a second, two JSON messages:
     ``{"type": "status", "version", "source", "measurement", "focus"}`` and
     ``{"type": "samples", "reset", ...}`` with the samples measured since the last one
     (`Controller.samples`; ``reset`` is true for a new measurement, whose history comes
@@ -33,7 +33,6 @@ import json
 import logging
 import socket
 import threading
-import time
 from collections.abc import Awaitable, Callable, MutableMapping
 from http.cookies import SimpleCookie
 from importlib import resources
@@ -489,7 +488,7 @@ def create_app(controller: Controller, token: str | None = None) -> FastAPI:
     @app.websocket("/ws")
     async def live(websocket: WebSocket) -> None:
         await websocket.accept()
-        client: dict[str, Any] = {"view": View(), "frame": None, "fps": PREVIEW_RATE, "sent": 0.0}
+        client: dict[str, Any] = {"view": View(), "frame": None, "fps": PREVIEW_RATE}
 
         async def listen() -> None:
             while True:
@@ -515,18 +514,24 @@ def create_app(controller: Controller, token: str | None = None) -> FastAPI:
         listener = asyncio.create_task(listen())
         number, since = 0, 0
         tick = 0
-        every = max(1, round(PREVIEW_RATE / STATUS_RATE))
         try:
             while not listener.done():
+                # Each tick takes the GIL from the measuring thread a few times, and on a
+                # small machine each time costs it about a millisecond (docs/gui.md,
+                # Speed): the loop ticks no faster than the page's live view, or the
+                # status, needs. Previews go every `frames`th tick, status and samples
+                # every `every`th.
+                frames = max(1, round(STATUS_RATE / client["fps"]))
+                rate = client["fps"] * frames
+                every = max(1, round(rate / STATUS_RATE))
                 # Cheap calls (a strided view, a few dicts) run inline: a thread hop per
                 # tick would cost the measuring thread more, in switches of the GIL.
-                now = time.monotonic()
                 data = None
-                if now - client["sent"] >= 1.0 / client["fps"] - 0.5 / PREVIEW_RATE:
+                # A new view (zoom, pan, resize) is drawn at the next tick.
+                if tick % frames == 0 or client["frame"] is None:
                     data = controller.preview(client["view"], since=client["frame"])
                 if data is not None:
                     client["frame"] = int.from_bytes(data[4:8], "little")
-                    client["sent"] = now
                     await websocket.send_bytes(data)
                 if tick % every == 0:
                     await websocket.send_json(_status(controller))
@@ -542,7 +547,7 @@ def create_app(controller: Controller, token: str | None = None) -> FastAPI:
                     since = batch["count"]
                     await websocket.send_json(batch)
                 tick += 1
-                await asyncio.sleep(1.0 / PREVIEW_RATE)
+                await asyncio.sleep(1.0 / rate)
         except (WebSocketDisconnect, RuntimeError):
             pass
         finally:
