@@ -1,7 +1,7 @@
 """What the app's server costs a measurement: a WebSocket client started and stopped.
 
 Run: ``.venv/bin/python benchmarks/gui_server_cost.py [--pairs 5] [--window 3]
-[--no-preview] [--tick 15]`` (not part of ``make bench``; Linux, for the thread's
+[--no-preview] [--tick 15] [--fps 15]`` (not part of ``make bench``; Linux, for the thread's
 counters). One long measurement through the app (the source and settings of
 ``bench_gui.py``); a Python WebSocket client in another process, which takes every
 message and draws nothing, is started and killed in turn. For each window it prints the
@@ -9,7 +9,8 @@ measuring thread's rate and, from ``/proc/self/task/TID/schedstat`` and ``stat``
 share of time it ran, waited on the run queue or was blocked (the GIL, locks), its
 voluntary and involuntary switches a second, its CPU time per frame and its user and
 system time. ``--no-preview`` sends no live frames (status and samples only);
-``--tick`` sets the server's loop rate (``server.PREVIEW_RATE``).
+``--tick`` sets the server's fastest loop rate (``server.PREVIEW_RATE``); ``--fps``, the live
+view's rate the client asks for.
 """
 
 from __future__ import annotations
@@ -59,6 +60,7 @@ def main() -> int:
     parser.add_argument("--window", type=float, default=3.0, help="seconds a window")
     parser.add_argument("--no-preview", action="store_true", help="send no live frames")
     parser.add_argument("--tick", type=float, default=web_server.PREVIEW_RATE)
+    parser.add_argument("--fps", type=float, default=web_server.PREVIEW_RATE)
     args = parser.parse_args()
     web_server.PREVIEW_RATE = args.tick
     rows: list[tuple[bool, tuple[float, ...]]] = []
@@ -78,7 +80,8 @@ def main() -> int:
                 for k in range(2 * args.pairs + 1):
                     connected = k % 2 == 1
                     if connected:
-                        client = subprocess.Popen([sys.executable, "-c", CLIENT, url])
+                        code = CLIENT.replace('"fps": 15', f'"fps": {args.fps}')
+                        client = subprocess.Popen([sys.executable, "-c", code, url])
                     elif client is not None:
                         client.kill()
                         client.wait()
