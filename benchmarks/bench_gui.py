@@ -238,9 +238,18 @@ def alternating(
             browser.check_drawn()
         finally:
             browser.close()
-    # Each window with the page running against the stopped windows on either side.
-    costs = [1 - rates[k] / ((rates[k - 1] + rates[k + 1]) / 2) for k in range(1, len(rates), 2)]
-    return [100 * cost for cost in costs], statistics.median(busy)
+    return window_costs(rates), statistics.median(busy)
+
+
+def window_costs(rates: list[float]) -> list[float]:
+    """Return the cost, %, of each odd window against the even ones on either side.
+
+    `rates` alternate: without, with, without, ... (an odd count).
+    """
+    return [
+        100 * (1 - rates[k] / ((rates[k - 1] + rates[k + 1]) / 2))
+        for k in range(1, len(rates) - 1, 2)
+    ]
 
 
 def _cpu(processes: list[psutil.Process]) -> float:

@@ -58,12 +58,14 @@ SCRIPTS = {
 }
 CASES = [*SCRIPTS, "page@2", "driven", "client", "no-page"]
 
+# argv: the WebSocket's address, and the live view's frames a second (15 if not given).
 CLIENT = """
 import asyncio, json, sys, websockets
 async def main():
+    fps = float(sys.argv[2]) if len(sys.argv) > 2 else 15.0
     async with websockets.connect(sys.argv[1], max_size=None) as socket:
         await socket.send(json.dumps({"type": "view", "x0": 0, "y0": 0, "x1": 640, "y1": 480,
-                                      "width": 900, "height": 675, "fps": 15}))
+                                      "width": 900, "height": 675, "fps": fps}))
         while True:
             message = await socket.recv()
             if isinstance(message, str):

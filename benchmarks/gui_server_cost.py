@@ -25,7 +25,7 @@ import threading
 import time
 from pathlib import Path
 
-from bench_gui import CONFIG, _images
+from bench_gui import CONFIG, _images, window_costs
 from bench_measure import MemorySequence
 from gui_cost_breakdown import CLIENT
 from rtcorr.app.web import server as web_server
@@ -80,8 +80,9 @@ def main() -> int:
                 for k in range(2 * args.pairs + 1):
                     connected = k % 2 == 1
                     if connected:
-                        code = CLIENT.replace('"fps": 15', f'"fps": {args.fps}')
-                        client = subprocess.Popen([sys.executable, "-c", code, url])
+                        client = subprocess.Popen(
+                            [sys.executable, "-c", CLIENT, url, str(args.fps)]
+                        )
                     elif client is not None:
                         client.kill()
                         client.wait()
@@ -123,11 +124,10 @@ def main() -> int:
             f"median {label}",
             "  ".join(f"{n} {v:.3f}" for n, v in zip(COLUMNS, medians, strict=True)),
         )
-    rates = [r[0] for _, r in rows]
-    costs = [1 - rates[k] / ((rates[k - 1] + rates[k + 1]) / 2) for k in range(1, len(rates), 2)]
+    costs = window_costs([r[0] for _, r in rows])
     print(
-        f"the client's cost: median {100 * statistics.median(costs):+.1f} % "
-        f"({', '.join(f'{100 * c:+.0f}' for c in costs)})"
+        f"the client's cost: median {statistics.median(costs):+.1f} % "
+        f"({', '.join(f'{c:+.0f}' for c in costs)})"
     )
     return 0
 

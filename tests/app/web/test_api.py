@@ -339,7 +339,7 @@ def test_a_slower_live_view_ticks_slower_and_keeps_the_status_rate(
             message = ws.receive()
             if message.get("bytes"):
                 previews += 1
-            elif '"status"' in (message.get("text") or ""):
+            elif message.get("text") and json.loads(message["text"])["type"] == "status":
                 statuses += 1
     assert previews <= 4
     assert 0.6 * 3.0 * STATUS_RATE <= statuses <= 1.4 * 3.0 * STATUS_RATE

@@ -517,7 +517,7 @@ def create_app(controller: Controller, token: str | None = None) -> FastAPI:
         try:
             while not listener.done():
                 # Each tick takes the GIL from the measuring thread a few times, and on a
-                # small machine each time costs it about a millisecond (docs/gui.md,
+                # small machine each time costs it 1-2 ms (docs/gui.md,
                 # Speed): the loop ticks no faster than the page's live view, or the
                 # status, needs. Previews go every `frames`th tick, status and samples
                 # every `every`th.
