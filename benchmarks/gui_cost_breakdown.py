@@ -16,10 +16,12 @@ Cases (all by default):
 - ``client``: no browser, a Python WebSocket client in another process that takes every
   message (what the server alone costs);
 - ``no-page``: the app with no page open;
-- ``pinned``: the page, with Chromium's threads held on one core and the measuring thread
-  on the other (Linux ``sched_setaffinity``); ``niced``: the page, Chromium at nice 19.
+- ``pinned``: the page, with Chromium's threads held on one core and the measuring
+  process on the other (Linux ``sched_setaffinity``); ``niced``: the page, Chromium at
+  nice 19.
 
-Besides the cost it prints the CPU the browser took and that of this process (cores).
+Besides the cost it prints the CPU the browser took and that of this process, the web
+server's (cores; the measurement runs in a process of its own).
 """
 
 from __future__ import annotations
@@ -30,7 +32,6 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -104,11 +105,9 @@ def run(case: str, frames: int, images: list[Any], out: Path, playwright: Any) -
                         os.setpriority(os.PRIO_PROCESS, thread.id, 19)
         me = psutil.Process()
         browser_before, ours_before = _cpu(watched), _cpu([me])
-        controller.start_measurement()
+        pid = controller.start_measurement()["pid"]
         if name == "pinned":
-            for thread in threading.enumerate():
-                if thread.name == "rtcorr-measurement" and thread.native_id is not None:
-                    os.sched_setaffinity(thread.native_id, {0})
+            os.sched_setaffinity(pid, {0})
         while controller.measuring:
             time.sleep(0.05)
         status = controller.measurement_status()

@@ -5,8 +5,9 @@ Run: ``.venv/bin/python benchmarks/gui_server_cost.py [--pairs 5] [--window 3]
 counters). One long measurement through the app (the source and settings of
 ``bench_gui.py``); a Python WebSocket client in another process, which takes every
 message and draws nothing, is started and killed in turn. For each window it prints the
-measuring thread's rate and, from ``/proc/self/task/TID/schedstat`` and ``stat``, the
-share of time it ran, waited on the run queue or was blocked (the GIL, locks), its
+measurement's rate and, from ``/proc/PID/task/PID/schedstat`` and ``stat`` of the
+measuring process's main thread (the session), the share of time it ran, waited on the
+run queue or was blocked (waiting for frames, locks), its
 voluntary and involuntary switches a second, its CPU time per frame and its user and
 system time. ``--no-preview`` sends no live frames (status and samples only);
 ``--tick`` sets the server's fastest loop rate (``server.PREVIEW_RATE``); ``--fps``, the live
@@ -21,7 +22,6 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -35,9 +35,9 @@ from rtcorr.app.web.server import LiveServer
 COLUMNS = ("frames/s", "ran", "run queue", "blocked", "vol/s", "invol/s", "µs/frame", "user", "sys")
 
 
-def _counters(thread: int) -> tuple[float, ...]:
+def _counters(pid: int) -> tuple[float, ...]:
     """Seconds run and waited on the run queue, switches, user and system seconds."""
-    task = Path(f"/proc/self/task/{thread}")
+    task = Path(f"/proc/{pid}/task/{pid}")
     ran, waited, _ = (int(v) for v in (task / "schedstat").read_text().split())
     status = dict(
         line.split(":", 1) for line in (task / "status").read_text().splitlines() if ":" in line
@@ -71,10 +71,8 @@ def main() -> int:
             if args.no_preview:
                 controller.preview = lambda *_, **__: None  # type: ignore[method-assign]
             url = server.url.replace("http", "ws", 1) + "ws"
-            controller.start_measurement()
+            pid = controller.start_measurement()["pid"]
             time.sleep(1.0)
-            thread = next(t for t in threading.enumerate() if t.name == "rtcorr-measurement")
-            assert thread.native_id is not None
             client = None
             try:
                 for k in range(2 * args.pairs + 1):
@@ -88,9 +86,9 @@ def main() -> int:
                         client.wait()
                     time.sleep(1.5)  # the client's interpreter starts and connects
                     frames, began = controller.progress()[1], time.monotonic()
-                    before = _counters(thread.native_id)
+                    before = _counters(pid)
                     time.sleep(args.window)
-                    after = _counters(thread.native_id)
+                    after = _counters(pid)
                     seconds = time.monotonic() - began
                     count = controller.progress()[1] - frames
                     ran, waited, vol, invol, user, system = (

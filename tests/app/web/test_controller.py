@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import multiprocessing
+import os
+import signal
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -18,9 +23,9 @@ from rtcorr.app.web.controller import (
     NotFoundError,
     View,
 )
-from rtcorr.app.web.feed import Feed
+from rtcorr.app.web.feed import Feed, FrameRing, SourceClosedByServerError
 from rtcorr.io.config import load_config
-from rtcorr.io.sources import FrameSource, open_source
+from rtcorr.io.sources import Frame, FrameSource, open_source
 
 STREAM = "synthetic:?motion=translation&velocity_u=4&size=320x240&fps=50&noise=0.5"
 RECORDING = "synthetic:?motion=translation&velocity_v=-5&size=320x240&fps=50&frames=30"
@@ -210,6 +215,59 @@ def test_start_needs_points_and_measurable_subsets(tmp_path: Path) -> None:
         assert not controller.measuring
 
 
+def test_a_crash_of_the_measuring_process_is_told_and_its_rows_kept(
+    controller: Controller,
+) -> None:
+    controller.add_point(160, 120)
+    status = controller.start_measurement()
+    assert status["pid"] not in (None, os.getpid())
+    _wait(lambda: controller.progress()[1] >= 5)
+    os.kill(status["pid"], signal.SIGKILL)
+    _wait(lambda: not controller.measuring)
+    status = controller.measurement_status()
+    assert "ended unexpectedly (exit code -9)" in status["error"]
+    assert len(read_results(status["folder"])) >= 5
+    # The app goes on.
+    controller.start_measurement()
+    _wait(lambda: controller.progress()[1] >= 3)
+    assert controller.stop_measurement()["status"] == "complete"
+
+
+SERVER_DIES = """
+import os, signal, sys, time
+from rtcorr.app.web.controller import Controller
+controller = Controller(sys.argv[1], out=sys.argv[2]).start()
+controller.wait_for_frame()
+controller.add_point(160, 120)
+status = controller.start_measurement()
+while controller.progress()[1] < 5:
+    time.sleep(0.02)
+print(status["pid"], status["folder"], flush=True)
+os.kill(os.getpid(), signal.SIGKILL)
+"""
+
+
+def test_the_measurement_closes_its_results_when_the_server_dies(tmp_path: Path) -> None:
+    # A script file without the `if __name__ == "__main__":` guard: the measuring process
+    # does not import it again.
+    script = tmp_path / "server.py"
+    script.write_text(SERVER_DIES)
+    server = subprocess.run(
+        [sys.executable, str(script), STREAM, str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert server.returncode == -signal.SIGKILL, server.stderr
+    _, folder = server.stdout.split()
+    # The orphaned process sees the server gone within its poll and closes the folder.
+    _wait(lambda: read_results(folder).meta["status"] != "running")
+    results = read_results(folder)
+    assert len(results) >= 5
+    assert results.meta["status"] == "failed"
+    assert "server ended" in results.meta["error"]
+
+
 def test_a_recording_is_measured_from_its_first_frame(tmp_path: Path) -> None:
     with Controller(RECORDING, out=tmp_path) as controller:
         assert controller.wait_for_frame().index == 0
@@ -231,18 +289,75 @@ def test_a_recording_is_measured_from_its_first_frame(tmp_path: Path) -> None:
         assert len(controller.measurements()) == 2
 
 
-def test_the_feed_counts_what_it_drops() -> None:
+def test_the_ring_counts_what_it_drops_and_gives_frames_in_order() -> None:
     source = open_source(RECORDING)
-    feed = Feed(source, maxsize=2)
-    frames = [source.get_frame(k) for k in range(5)]
-    assert [feed.offer(f) for f in frames] == [True, True, False, False, False]
-    assert feed.dropped_frames == 3
-    assert feed.depth == 2
-    feed.finish()
-    assert [f.index for f in feed] == [0, 1]
-    assert not feed.offer(frames[0])
-    assert feed.description == source.description
-    assert feed.shape == source.shape
+    ring = FrameRing(source.shape, source.dtype, 2)
+    try:
+        frames = [source.get_frame(k) for k in range(5)]
+        assert [ring.offer(f) for f in frames] == [True, True, False, False, False]
+        assert ring.dropped_frames == ring.dropped == 3
+        assert ring.depth == 2
+        ring.count_device_drops(4)
+        ring.finish()
+        feed = Feed(ring, _facts(source))
+        read = [(f.index, f.time, f.image.copy()) for f in feed]
+        assert [(index, t) for index, t, _ in read] == [(0, 0.0), (1, 0.02)]
+        assert all(np.array_equal(image, frames[k].image) for k, (_, _, image) in enumerate(read))
+        assert not ring.offer(frames[0])
+        assert feed.dropped_frames == 7
+        assert feed.description == source.description
+        assert feed.shape == source.shape
+        assert feed.dtype == source.dtype
+    finally:
+        ring.close()
+    assert ring.closed
+    assert ring.finished
+    assert ring.depth == 0
+
+
+def test_the_ring_passes_unreadable_frames_and_temperatures() -> None:
+    ring = FrameRing((240, 320), np.uint8, 4)
+    try:
+        image = np.full((240, 320), 7, np.uint8)
+        ring.offer(Frame(0, 0.0, image, {"temperature_c": 40.5}))
+        ring.offer(Frame(1, 0.1, None, error="a torn frame"))
+        ring.offer(Frame(2, 0.2, np.zeros((10, 10), np.uint8)))
+        ring.finish()
+        good, torn, small = list(Feed(ring, _facts(open_source(STREAM))))
+        assert good.metadata == {"temperature_c": 40.5}
+        assert good.image[0, 0] == 7
+        assert torn.image is None
+        assert "could not be read" in torn.error
+        assert small.image is None
+        assert "size differs" in small.error
+    finally:
+        ring.close()
+
+
+def test_a_feed_whose_server_is_gone_raises() -> None:
+    ring = FrameRing((240, 320), np.uint8, 2)
+    reader, writer = multiprocessing.Pipe(duplex=False)
+    writer.send({"temperature_c": 39.0})
+    writer.close()
+    try:
+        feed = Feed(ring, _facts(open_source(STREAM)), reader)
+        with pytest.raises(SourceClosedByServerError, match="server ended"):
+            list(feed)
+        assert feed.status() == {"temperature_c": 39.0}
+    finally:
+        ring.close()
+
+
+def _facts(source: FrameSource) -> dict:
+    return {
+        "source": source.source,
+        "shape": source.shape,
+        "dtype": source.dtype.str,
+        "frame_rate": source.frame_rate,
+        "bit_depth": source.bit_depth,
+        "description": source.description,
+        "metadata": source.metadata,
+    }
 
 
 def test_preview_is_down_scaled_to_the_canvas(controller: Controller) -> None:

@@ -6,12 +6,14 @@ HTTP and scripts may use it directly:
 * one **acquisition thread** owns the source (a camera can be opened once). A live
   stream (a camera, the endless simulated specimen) runs all the time: each frame becomes
   the live view's latest frame and, while a measurement runs, is offered to its
-  :class:`~rtcorr.app.web.feed.Feed` (dropped and counted when the measurement cannot
-  keep up). A recording (a sized file) shows its first frame while the gauges are placed;
-  START measures it from that frame to its end at full speed, nothing dropped;
-* the **measurement** is a :class:`~rtcorr.app.session.Session` in its own thread,
-  writing through the same crash-safe recorder as ``rtcorr measure``; its listener only
-  appends each sample to a ring buffer, so the page never slows the measurement;
+  :class:`~rtcorr.app.web.feed.FrameRing` (dropped and counted when the measurement
+  cannot keep up). A recording (a sized file) shows its first frame while the gauges are
+  placed; START reads it from that frame to its end into the ring at full speed, nothing
+  dropped;
+* the **measurement** is a :class:`~rtcorr.app.session.Session` in a process of its own
+  (:mod:`rtcorr.app.web.measuring`), writing through the same crash-safe recorder as
+  ``rtcorr measure``; it appends each sample to a ring in shared memory, which the page
+  reads, so the page and the server never hold the measurement up;
 * the **gauges** (points with stable ids, extensometers, the reference point, the scale)
   and the **settings** (N, κ, mode, sampling rate, saving frames, project), which become
   the :class:`~rtcorr.io.config.MeasurementConfig` of DESIGN.md: a set-up saved as TOML
@@ -33,7 +35,6 @@ from __future__ import annotations
 
 import collections
 import datetime
-import itertools
 import json
 import logging
 import math
@@ -49,8 +50,9 @@ from typing import Any
 
 import numpy as np
 
-from rtcorr.app.session import Limits, Session, SessionSummary
-from rtcorr.app.web.feed import Feed, Replay, queue_length
+from rtcorr.app.session import Limits
+from rtcorr.app.web.feed import FrameRing, ring_slots
+from rtcorr.app.web.measuring import Job, MeasuringProcess, SampleRing, context, warm_up
 from rtcorr.core.errors import DegenerateSubsetWarning, InvalidInputError, RtcorrError
 from rtcorr.core.gauges import Extensometer, Point, Scale
 from rtcorr.core.pattern import (
@@ -59,7 +61,6 @@ from rtcorr.core.pattern import (
     mean_intensity_gradient,
     subset_quality,
 )
-from rtcorr.core.tracking import Sample
 from rtcorr.io.config import CameraSettings, ConfigError, MeasurementConfig
 from rtcorr.io.recorders import META_FILE, RESULTS_FILE
 from rtcorr.io.sources import Frame, FrameSequence, FrameSource, open_source, realtime
@@ -220,19 +221,24 @@ class _Extensometer:
 
 @dataclass
 class _Measurement:
-    """One measurement's live state, shared by its thread and the readers."""
+    """One measurement as the server sees it: its process, its rings, how it ended."""
 
     folder: Path
-    session: Session
-    feed: Feed
+    process: MeasuringProcess
+    frames: FrameRing
+    samples: SampleRing
     config: MeasurementConfig
     started: float
-    thread: threading.Thread | None = None
-    summary: SessionSummary | None = None
-    error: str | None = None
-    first_time: float = math.nan
-    lag: float = math.nan
+    device_dropped_at_start: int = 0
     done: bool = False
+
+    @property
+    def summary(self) -> Any:
+        return self.process.summary
+
+    @property
+    def error(self) -> str | None:
+        return self.process.error
 
 
 def _check_name(name: Any, what: str) -> str:
@@ -324,9 +330,8 @@ class Controller:
         # The measurement and its ring of samples.
         self._measurement: _Measurement | None = None
         self._measurement_number = 0
-        self._ring: collections.deque[Sample] = collections.deque(maxlen=RING)
         self._ring_lock = threading.Lock()
-        self._sample_count = 0
+        self._begin = threading.Event()
         self._rate_mark = (time.monotonic(), 0)
         self._rate = math.nan
         # The focus meter.
@@ -351,6 +356,9 @@ class Controller:
                     target=self._acquire, name="rtcorr-acquisition", daemon=True
                 )
                 self._thread.start()
+                # The measuring processes' fork server imports the session meanwhile, so
+                # that START forks one in milliseconds.
+                threading.Thread(target=warm_up, name="rtcorr-warm-up", daemon=True).start()
         return self
 
     def close(self) -> None:
@@ -358,13 +366,20 @@ class Controller:
         measurement = self._measurement
         if measurement is not None and not measurement.done:
             self._finish(measurement)
-            if measurement.thread is not None:
-                measurement.thread.join(timeout=30)
+            if not measurement.process.wait(30):
+                log.error("the measuring process did not end within 30 s; ended now")
+                measurement.process.terminate()
+                measurement.process.wait(5)
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=10)
         if not self._thread or not self._thread.is_alive():
             self._source.close()
+        if measurement is not None:
+            with self._ring_lock:
+                measurement.samples.close()
+            if not self._thread or not self._thread.is_alive():
+                measurement.frames.close()
 
     def __enter__(self) -> Controller:
         return self.start()
@@ -416,7 +431,7 @@ class Controller:
             self._ended = True
             measurement = self._measurement
             if measurement is not None:
-                measurement.feed.finish()
+                self._finish(measurement)
 
     def _acquire_stream(self) -> None:
         source = self._source
@@ -430,19 +445,40 @@ class Controller:
                 return
             self._show(frame)
             measurement = self._measurement
-            if measurement is not None and not measurement.done:
-                measurement.feed.offer(frame)
+            if measurement is not None and not measurement.frames.closed:
+                ring = measurement.frames
+                if ring.finished:
+                    # This thread is the ring's only writer: it lets go of it when done.
+                    ring.close()
+                else:
+                    ring.offer(frame)
             now = time.monotonic()
             if now - polled >= STATUS_INTERVAL:
                 polled = now
                 self._camera = self._poll_status()
+                if measurement is not None and not measurement.done:
+                    self._count_device_drops(measurement)
+                    measurement.process.send_status(self._camera)
 
     def _acquire_recording(self) -> None:
-        # A recording is shown at its first frame; a measurement reads it itself (Replay).
+        # A recording is shown at its first frame; START reads it from there into the ring.
         source = self._source
         assert isinstance(source, FrameSequence)
         self._show_first_readable(source)
-        self._stop.wait()
+        while not self._stop.is_set():
+            if not self._begin.wait(0.1):
+                continue
+            self._begin.clear()
+            measurement = self._measurement
+            if measurement is None:
+                continue
+            ring = measurement.frames
+            for frame in source:
+                if self._stop.is_set() or not ring.offer(frame, block=True):
+                    break
+                self._show(frame)
+            ring.finish()
+            ring.close()
 
     def _show_first_readable(self, source: FrameSequence) -> None:
         for index in range(len(source)):
@@ -1042,66 +1078,81 @@ class Controller:
                 raise InvalidRequestError(str(error)) from None
             settings = self._settings
             stamp = datetime.datetime.now().strftime("%Y-%m-%d_%H-%M-%S")
-            feed: Feed = (
-                Replay(self._source, self._show)
-                if self.recording
-                else Feed(self._source, queue_length(self._source), status=lambda: self._camera)
-            )
-            session = Session(
-                feed,
-                config,
-                self.project_folder / stamp,
+            source = self._source
+            job = Job(
+                config=config,
+                folder=self.project_folder / stamp,
                 limits=Limits(rate=settings.rate),
                 save_frames=settings.save_frames,
-                listeners=[self._on_sample],
+                facts={
+                    "source": source.source,
+                    "shape": source.shape,
+                    "dtype": source.dtype.str,
+                    "frame_rate": source.frame_rate,
+                    "bit_depth": source.bit_depth,
+                    "description": source.description,
+                    "metadata": source.metadata,
+                },
+                camera=dict(self._camera),
             )
+            frames = FrameRing(
+                source.shape,
+                source.dtype,
+                ring_slots(source.shape, source.dtype),
+                context=context(),
+            )
+            samples = SampleRing(
+                [p.name for p in config.points],
+                [g.name for g in config.extensometers],
+                "mm" if config.px_per_mm else "px",
+                RING,
+            )
+            process = MeasuringProcess(job, frames, samples)
             measurement = _Measurement(
-                folder=session.out,
-                session=session,
-                feed=feed,
+                folder=job.folder,
+                process=process,
+                frames=frames,
+                samples=samples,
                 config=config,
                 started=time.monotonic(),
+                device_dropped_at_start=source.dropped_frames,
             )
+            try:
+                process.start(on_end=lambda _: self._ended_measurement(measurement))
+            except BaseException:
+                frames.close()
+                samples.close()
+                raise
             with self._ring_lock:
-                self._ring.clear()
+                previous, self._measurement = self._measurement, measurement
                 self._measurement_number += 1
-                self._sample_count = 0
+                if previous is not None:
+                    previous.samples.close()
             self._rate_mark = (measurement.started, 0)
             self._rate = math.nan
-            thread = threading.Thread(
-                target=self._run, args=(measurement,), name="rtcorr-measurement", daemon=True
-            )
-            measurement.thread = thread
-            self._measurement = measurement
-            thread.start()
+            if self.recording:
+                self._begin.set()
             self._changed()
             return self.measurement_status()
 
-    def _run(self, measurement: _Measurement) -> None:
-        try:
-            measurement.summary = measurement.session.run()
-            measurement.folder = measurement.summary.folder
-        except Exception as error:  # shown to the user; the app goes on
-            log.exception("the measurement failed")
-            measurement.error = f"{type(error).__name__}: {error}"
-        finally:
-            measurement.feed.finish()
-            measurement.done = True
-            self._changed()
+    def _ended_measurement(self, measurement: _Measurement) -> None:
+        # On the thread that watched the measuring process.
+        summary = measurement.summary
+        if summary is not None:
+            measurement.folder = summary.folder
+        elif measurement.error:
+            log.error("the measurement failed: %s", measurement.error)
+        measurement.done = True
+        self._changed()
 
-    def _on_sample(self, sample: Sample) -> None:
-        # On the measuring thread: O(1), nothing encoded or sent here.
-        measurement = self._measurement
-        with self._ring_lock:
-            self._ring.append(sample)
-            self._sample_count += 1
-        if measurement is not None:
-            if math.isnan(measurement.first_time):
-                measurement.first_time = sample.time
-            measurement.lag = time.monotonic() - measurement.feed.acquired_at
+    def _count_device_drops(self, measurement: _Measurement) -> None:
+        measurement.frames.count_device_drops(
+            self._source.dropped_frames - measurement.device_dropped_at_start
+        )
 
     def _finish(self, measurement: _Measurement) -> None:
-        measurement.feed.finish()
+        self._count_device_drops(measurement)
+        measurement.frames.finish()
 
     def stop_measurement(self, *, wait: float = 10.0) -> dict[str, Any]:
         """Stop the measurement after the frames already acquired; wait for its folder.
@@ -1125,8 +1176,7 @@ class Controller:
         if measurement is None or measurement.done:
             raise ConflictError("no measurement is running")
         self._finish(measurement)
-        if measurement.thread is not None:
-            measurement.thread.join(timeout=wait)
+        measurement.process.wait(wait)
         return self.measurement_status()
 
     def measurement_status(self) -> dict[str, Any]:
@@ -1139,14 +1189,13 @@ class Controller:
             ``folder``, ``name``, ``frames`` (rows written), ``elapsed_s``, ``rate``
             (samples/s over the last second or so), ``mean_rate``, ``dropped`` (frames
             the measurement could not take), ``lag_s`` (from acquiring a frame to its
-            row written), ``queued``, ``status`` (``complete``, ``interrupted``...) and
-            ``error``.
+            row written), ``queued``, ``status`` (``complete``, ``interrupted``...),
+            ``error`` and ``pid`` (the measuring process's).
         """
         measurement = self._measurement
         if measurement is None:
             return {"state": "idle", "number": 0}
-        with self._ring_lock:
-            count = self._sample_count
+        count = measurement.samples.count
         now = time.monotonic()
         end = (
             now
@@ -1160,6 +1209,7 @@ class Controller:
             self._rate = (count - mark_count) / (now - mark_time)
             self._rate_mark = (now, count)
         summary = measurement.summary
+        lag = measurement.samples.lag
         return {
             "state": "idle" if measurement.done else "measuring",
             "number": self._measurement_number,
@@ -1169,18 +1219,22 @@ class Controller:
             "elapsed_s": round(elapsed, 3),
             "rate": None if math.isnan(self._rate) or measurement.done else round(self._rate, 2),
             "mean_rate": round(count / elapsed, 2) if elapsed > 0 else None,
-            "dropped": measurement.feed.dropped_frames,
-            "lag_s": None if math.isnan(measurement.lag) else round(measurement.lag, 4),
-            "queued": measurement.feed.depth,
+            "dropped": measurement.frames.dropped
+            + self._source.dropped_frames
+            - measurement.device_dropped_at_start,
+            "lag_s": None if math.isnan(lag) else round(lag, 4),
+            "queued": measurement.frames.depth,
             "status": summary.status if summary else ("running" if not measurement.done else None),
             "unit": "mm" if measurement.config.px_per_mm else "px",
             "error": measurement.error,
+            "pid": measurement.process.process.pid,
         }
 
     def progress(self) -> tuple[int, int]:
         """Return ``(measurement number, samples so far)``: cheap, to poll for new samples."""
         with self._ring_lock:
-            return self._measurement_number, self._sample_count
+            measurement = self._measurement
+            return self._measurement_number, 0 if measurement is None else measurement.samples.count
 
     def samples(self, since: int = 0, *, most: int = 300) -> dict[str, Any]:
         """Return the samples measured after the first `since` ones, thinned to `most`.
@@ -1203,39 +1257,35 @@ class Controller:
             ``[x, y]`` px of the newest sample) and ``unit``. Lost values are None.
         """
         with self._ring_lock:
-            count = self._sample_count
             number = self._measurement_number
-            new = max(0, min(count - max(since, 0), len(self._ring)))
-            tail = list(itertools.islice(reversed(self._ring), new))[::-1]
-        if len(tail) > most:
-            picks = np.unique(np.linspace(0, len(tail) - 1, most).round().astype(int))
-            tail = [tail[k] for k in picks]
-        measurement = self._measurement
-        first = measurement.first_time if measurement is not None else math.nan
+            measurement = self._measurement
+            ring = None if measurement is None else measurement.samples
+            count, rows = (0, None) if ring is None else ring.since(since, most)
         batch: dict[str, Any] = {
             "number": number,
             "count": count,
-            "t": [_num(s.time - first) for s in tail],
-            "frame": [s.frame for s in tail],
+            "t": [],
+            "frame": [],
             "points": {},
             "extensometers": {},
             "positions": {},
-            "unit": tail[-1].unit if tail else None,
+            "unit": None,
         }
-        if tail:
-            last = tail[-1]
-            for k, name in enumerate(last.points):
-                batch["points"][name] = {
-                    "u": [_num(s.u[k]) for s in tail],
-                    "v": [_num(s.v[k]) for s in tail],
-                    "quality": [_num(s.quality[k]) for s in tail],
-                }
-                batch["positions"][name] = [_num(last.x[k]), _num(last.y[k])]
-            for k, name in enumerate(last.extensometers):
-                batch["extensometers"][name] = {
-                    key: [_num(getattr(s, key)[k]) for s in tail]
-                    for key in ("dx", "dy", "extension", "strain")
-                }
+        if ring is None or rows is None or not len(rows):
+            return batch
+        columns = ring.columns(rows)
+        batch["t"] = _nums(columns["time"] - ring.first_time)
+        batch["frame"] = columns["frame"].astype(np.int64).tolist()
+        batch["unit"] = ring.unit
+        for k, name in enumerate(ring.points):
+            batch["points"][name] = {
+                key: _nums(columns[key][:, k]) for key in ("u", "v", "quality")
+            }
+            batch["positions"][name] = [_num(columns["x"][-1, k]), _num(columns["y"][-1, k])]
+        for k, name in enumerate(ring.extensometers):
+            batch["extensometers"][name] = {
+                key: _nums(columns[key][:, k]) for key in ("dx", "dy", "extension", "strain")
+            }
         return batch
 
     # -- set-up aids -------------------------------------------------------------------
@@ -1523,6 +1573,11 @@ def _config_from_dict(data: dict[str, Any]) -> MeasurementConfig:
 def _num(value: Any) -> float | None:
     number = float(value)
     return number if math.isfinite(number) else None
+
+
+def _nums(values: np.ndarray[Any, Any]) -> list[float | None]:
+    """Return a column as JSON numbers, None where it is not finite (a lost point)."""
+    return [v if math.isfinite(v) else None for v in values.tolist()]
 
 
 def _jsonable(value: Any) -> Any:

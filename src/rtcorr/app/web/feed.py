@@ -1,213 +1,416 @@
-"""The bridge between the one acquisition thread and a measurement: `Feed`.
+"""Frames from the acquisition thread to the measuring process: `FrameRing` and `Feed`.
 
-A camera can be opened once, so the web app has one thread that owns the source: it
-shows every frame in the live view and, while a measurement runs, offers it to a `Feed`,
-which the :class:`~rtcorr.app.session.Session` reads as its source. A live stream is
-never waited for: when the measurement falls behind and the bounded queue is full, the
-frame is dropped and counted (the count goes to the status line), never lost silently. A
-recording needs no such thread: a `Replay` reads it on the measuring thread, from its
-first frame, and nothing is dropped.
+A camera can be opened once, so the web app has one thread, in the web server's process,
+that owns the source: it shows every frame in the live view and, while a measurement
+runs, offers it to a `FrameRing`, a bounded buffer of frame slots in shared memory. The
+measurement runs in a process of its own (:mod:`rtcorr.app.web.measuring`) and reads the
+ring through a `Feed`, the source of its :class:`~rtcorr.app.session.Session`.
+
+A live stream is never waited for: when the measurement falls behind and every slot is
+full, the frame is dropped and counted (the count goes to the status line and to
+``meta.json``), never lost silently. A recording is read by the same thread from its
+first frame, waiting for a free slot: nothing is dropped.
+
+The measuring process reads each frame in place, without a copy: a slot is given back
+when the session asks for the next frame, by which time it is done with the last one
+(the tracker keeps spectra, not images; the recorder writes an image at once).
 """
 
 from __future__ import annotations
 
-import queue
-import threading
+import contextlib
+import math
+import multiprocessing
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
+from multiprocessing import shared_memory
+from multiprocessing.connection import Connection
 from typing import Any
+
+import numpy as np
 
 from rtcorr.io.sources import Frame, FrameSource
 
-__all__ = ["Feed", "Replay", "queue_length"]
+__all__ = ["Feed", "FrameRing", "SourceClosedByServerError", "ring_slots"]
 
-#: Memory a queue of frames may hold, bytes.
-QUEUE_BYTES = 256 * 2**20
+#: Shared memory the frame slots may take, bytes.
+RING_BYTES = 64 * 2**20
+#: Seconds a reader or a blocked writer waits before it looks again at the ring's state.
+POLL = 0.05
+
+# The control words, float64 (exact for counts below 2**53).
+_HEAD, _TAIL, _FINISHED, _DROPPED, _DEVICE_DROPPED = range(5)
+_CONTROL = 8
+# Each slot's facts: frame index, time, acquired (monotonic s), chip temperature, state.
+_INDEX, _TIME, _ACQUIRED, _TEMPERATURE, _STATE = range(5)
+_FACTS = 5
+_UNREADABLE, _READABLE, _OTHER_SIZE = 0.0, 1.0, 2.0
+_ALIGN = 64
 
 
-def queue_length(source: FrameSource, *, most: int = 256) -> int:
-    """Return how many frames of `source` a queue holds within `QUEUE_BYTES`, 2 to `most`.
+def ring_slots(shape: tuple[int, int], dtype: Any, *, most: int = 64) -> int:
+    """Return how many frames of `shape` and `dtype` a ring holds within `RING_BYTES`.
 
     Parameters
     ----------
-    source : FrameSource
-        The source whose frames are queued.
+    shape : (int, int)
+        ``(rows, cols)`` of a frame.
+    dtype : dtype
+        Its pixels' type.
     most : int, optional
         Upper bound.
 
     Returns
     -------
     int
-        The queue length.
+        Between 2 and `most`.
     """
-    rows, cols = source.shape
-    frame_bytes = max(rows * cols * source.dtype.itemsize, 1)
-    return max(2, min(most, QUEUE_BYTES // frame_bytes))
+    frame_bytes = max(shape[0] * shape[1] * np.dtype(dtype).itemsize, 1)
+    return max(2, min(most, RING_BYTES // frame_bytes))
 
 
-class Feed(FrameSource):
-    """A source that yields what the acquisition thread offers: a bounded queue.
+class SourceClosedByServerError(ConnectionError):
+    """The web server's process ended while its measurement was reading frames."""
+
+
+class FrameRing:
+    """A bounded buffer of frames in shared memory: one writer, one reader process.
 
     Parameters
     ----------
-    source : FrameSource
-        The real source, which this one describes (shape, rate, metadata) but never
-        reads or closes.
-    maxsize : int
-        Frames the queue holds.
-    status : callable, optional
-        Returns the device's live status for `status` (the session samples the chip
-        temperature from it). The acquisition thread polls the camera and caches it, so
-        that the driver is called from one thread only; without it, the real source's
-        `status` is called (a file's: empty).
+    shape : (int, int)
+        ``(rows, cols)`` of the frames.
+    dtype : dtype
+        Their pixels' type.
+    slots : int
+        Frames the ring holds.
+    context : multiprocessing context, optional
+        The one the reader process is started from (its semaphores come from it).
 
     Notes
     -----
-    Iteration ends when `finish` has been called and the queue is empty, or when the feed
-    is closed (the session closes its source when it ends).
+    The web server's acquisition thread writes (`offer`, `finish`); the measuring
+    process reads (`frames`). The ring goes to that process as an argument of its
+    `multiprocessing.Process`: its semaphores can be shared only that way. The writer
+    owns the shared memory: `close` there frees it.
     """
-
-    format_name = "feed"
 
     def __init__(
         self,
-        source: FrameSource,
-        maxsize: int,
+        shape: tuple[int, int],
+        dtype: Any,
+        slots: int,
         *,
-        status: Callable[[], dict[str, Any]] | None = None,
+        context: Any = None,
     ) -> None:
-        self._real = source
-        self._status = status
-        self._source = source.source
-        self._shape = source.shape
-        self._dtype = source.dtype
-        self._frame_rate = source.frame_rate
-        self._bit_depth = source.bit_depth
-        self._extra = {}
-        self._queue: queue.Queue[tuple[Frame, float]] = queue.Queue(maxsize)
-        self._finished = threading.Event()
-        self._device_dropped_at_start = source.dropped_frames
+        context = context or multiprocessing.get_context()
+        self.shape = (int(shape[0]), int(shape[1]))
+        self.dtype = np.dtype(dtype)
+        self.slots = int(slots)
+        if self.slots < 1:
+            raise ValueError(f"a ring needs at least one slot, got {slots}")
+        self._memory = shared_memory.SharedMemory(create=True, size=self._size())
+        self._owner = True
+        self._free = context.Semaphore(self.slots)
+        self._filled = context.Semaphore(0)
+        self._map()
+        self._control[:] = 0.0
+        #: Frames dropped because every slot was full (writer's count).
+        self.dropped = 0
+        #: Frames written.
+        self.offered = 0
+
+    def _layout(self) -> tuple[int, int, int]:
+        facts = _CONTROL * 8
+        images = -(-(facts + self.slots * _FACTS * 8) // _ALIGN) * _ALIGN
+        end = images + self.slots * self.shape[0] * self.shape[1] * self.dtype.itemsize
+        return facts, images, end
+
+    def _size(self) -> int:
+        return self._layout()[2]
+
+    def _map(self) -> None:
+        facts, images, _ = self._layout()
+        buffer = self._memory.buf
+        self._control = np.ndarray((_CONTROL,), np.float64, buffer, 0)
+        self._facts = np.ndarray((self.slots, _FACTS), np.float64, buffer, facts)
+        self._images = np.ndarray((self.slots, *self.shape), self.dtype, buffer, images)
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {
+            "name": self._memory.name,
+            "shape": self.shape,
+            "dtype": self.dtype.str,
+            "slots": self.slots,
+            "free": self._free,
+            "filled": self._filled,
+        }
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.shape = tuple(state["shape"])  # type: ignore[assignment]
+        self.dtype = np.dtype(state["dtype"])
+        self.slots = state["slots"]
+        self._free = state["free"]
+        self._filled = state["filled"]
+        self._memory = shared_memory.SharedMemory(name=state["name"])
+        self._owner = False
+        self._map()
         self.dropped = 0
         self.offered = 0
-        #: Monotonic time at which the frame last yielded was acquired.
-        self.acquired_at = float("nan")
 
-    @classmethod
-    def probe(cls, source: str) -> str | None:
-        """Decline every path: a feed is made by the web app, never opened."""
-        return "a feed is made by the web app's acquisition thread, not opened"
+    # -- the writer ----------------------------------------------------------------------
 
     @property
-    def description(self) -> str:
-        """The real source's description."""
-        return self._real.description
-
-    @property
-    def metadata(self) -> dict[str, Any]:
-        """The real source's metadata."""
-        return self._real.metadata
-
-    def status(self) -> dict[str, Any]:
-        """Return the device's live status, as the acquisition thread last read it."""
-        return dict(self._status()) if self._status is not None else self._real.status()
-
-    @property
-    def dropped_frames(self) -> int:
-        """Frames dropped here (queue full) and by the device since the feed was made."""
-        return self.dropped + self._real.dropped_frames - self._device_dropped_at_start
-
-    @property
-    def depth(self) -> int:
-        """Frames waiting in the queue."""
-        return self._queue.qsize()
+    def closed(self) -> bool:
+        """True once this side has let go of the shared memory."""
+        return self._control is None
 
     @property
     def finished(self) -> bool:
-        """True once no more frames will be offered."""
-        return self._finished.is_set() or self.closed
+        """True once no more frames will be written (or this side is closed)."""
+        control = self._control
+        return control is None or bool(control[_FINISHED])
+
+    @property
+    def depth(self) -> int:
+        """Frames written and not yet taken by the reader (0 once closed)."""
+        control = self._control
+        return 0 if control is None else max(int(control[_HEAD] - control[_TAIL]), 0)
 
     def offer(self, frame: Frame, *, block: bool = False) -> bool:
-        """Queue a frame; without `block`, drop and count it when the queue is full.
+        """Write a frame; without `block`, drop and count it when every slot is full.
 
         Parameters
         ----------
         frame : Frame
             The frame just acquired.
         block : bool, optional
-            Wait for room (a recording); give up only when the feed finishes.
+            Wait for a free slot (a recording); give up only when the ring finishes.
 
         Returns
         -------
         bool
-            True when the frame was queued.
+            True when the frame was written.
         """
         if self.finished:
             return False
-        item = (frame, time.monotonic())
         if not block:
-            try:
-                self._queue.put_nowait(item)
-            except queue.Full:
+            if not self._free.acquire(False):
                 self.dropped += 1
+                self._control[_DROPPED] = self.dropped
                 return False
-            self.offered += 1
-            return True
-        while not self.finished:
-            try:
-                self._queue.put(item, timeout=0.05)
-            except queue.Full:
-                continue
-            self.offered += 1
-            return True
-        return False
+        else:
+            while not self._free.acquire(timeout=POLL):
+                if self.finished:
+                    return False
+        slot = self.offered % self.slots
+        image = frame.image
+        if image is None:
+            state = _UNREADABLE
+        elif image.shape != self.shape:
+            state = _OTHER_SIZE
+        else:
+            state = _READABLE
+            np.copyto(self._images[slot], image, casting="unsafe")
+        temperature = frame.metadata.get("temperature_c") if frame.metadata else None
+        facts = self._facts[slot]
+        facts[_INDEX] = frame.index
+        facts[_TIME] = frame.time
+        facts[_ACQUIRED] = time.monotonic()
+        facts[_TEMPERATURE] = _number(temperature)
+        facts[_STATE] = state
+        self.offered += 1
+        self._control[_HEAD] = self.offered
+        self._filled.release()
+        return True
+
+    def count_device_drops(self, dropped: int) -> None:
+        """Tell the reader how many frames the device itself dropped so far."""
+        control = self._control
+        if control is not None:
+            control[_DEVICE_DROPPED] = dropped
 
     def finish(self) -> None:
-        """Say that no more frames come: iteration ends once the queue is empty."""
-        self._finished.set()
+        """Say that no more frames come: the reader ends once it has taken the rest."""
+        control = self._control
+        if control is not None:
+            control[_FINISHED] = 1.0
 
-    def __iter__(self) -> Iterator[Frame]:
-        """Yield the queued frames until `finish` (queue drained) or `close`."""
-        while not self.closed:
-            try:
-                frame, acquired = self._queue.get(timeout=0.05)
-            except queue.Empty:
-                if self._finished.is_set():
-                    return
-                continue
-            self.acquired_at = acquired
-            yield frame
+    def close(self) -> None:
+        """Let go of the shared memory (idempotent); the writer also frees it.
 
-    def _close(self) -> None:
-        self._finished.set()
+        The reader's mapping stays valid: a measuring process still draining the ring
+        reads on. Only the writer may close while frames are offered: `offer` is not
+        guarded against a concurrent close.
+        """
+        if self._control is None:
+            return
+        self._control = self._facts = self._images = None  # type: ignore[assignment]
+        release(self._memory, owner=self._owner)
+
+    # -- the reader ----------------------------------------------------------------------
+
+    @property
+    def dropped_frames(self) -> int:
+        """Frames dropped by the ring and by the device, as the writer last said."""
+        return int(self._control[_DROPPED] + self._control[_DEVICE_DROPPED])
+
+    def frames(self, alive: Any = None) -> Iterator[tuple[Frame, float]]:
+        """Yield ``(frame, acquired)`` until the writer finishes and the ring is empty.
+
+        Each frame's image is a view of its slot, valid until the next frame is asked for.
+
+        Parameters
+        ----------
+        alive : callable, optional
+            Called while no frame comes; returns False when the writer is gone for good.
+
+        Raises
+        ------
+        SourceClosedByServerError
+            When `alive` says the writer is gone.
+        """
+        held = False
+        tail = int(self._control[_TAIL])
+        try:
+            while True:
+                if held:
+                    self._free.release()
+                    held = False
+                if not self._filled.acquire(timeout=POLL):
+                    if self.finished and self._control[_HEAD] <= tail:
+                        return
+                    if alive is not None and not alive():
+                        raise SourceClosedByServerError(
+                            "the rtcorr gui server ended while measuring; the results so far "
+                            "are kept"
+                        )
+                    continue
+                slot = tail % self.slots
+                facts = self._facts[slot]
+                state = facts[_STATE]
+                temperature = facts[_TEMPERATURE]
+                metadata = {} if math.isnan(temperature) else {"temperature_c": temperature}
+                frame = Frame(
+                    index=int(facts[_INDEX]),
+                    time=float(facts[_TIME]),
+                    image=self._images[slot] if state == _READABLE else None,
+                    metadata=metadata,
+                    error=None
+                    if state == _READABLE
+                    else (
+                        "it could not be read (the server's log says why)"
+                        if state == _UNREADABLE
+                        else "its size differs from the source's"
+                    ),
+                )
+                acquired = float(facts[_ACQUIRED])
+                tail += 1
+                self._control[_TAIL] = tail
+                held = True
+                yield frame, acquired
+        finally:
+            if held:
+                self._free.release()
 
 
-class Replay(Feed):
-    """A feed that reads a recording itself, on the measuring thread, from its first frame.
-
-    A file can be read by whoever measures it, and a measurement of a recording should
-    go as fast as `rtcorr measure` goes: so no frame is handed from thread to thread.
-    Each frame read is shown in the live view (`on_frame`, O(1)) before it is measured.
+class Feed(FrameSource):
+    """The measuring process's source: the frames of a `FrameRing`.
 
     Parameters
     ----------
-    source : FrameSource
-        The recording; it is not closed.
-    on_frame : callable
-        Called with every frame read.
+    ring : FrameRing
+        Where the frames come from.
+    facts : dict
+        The real source's ``source``, ``shape``, ``dtype``, ``frame_rate``,
+        ``bit_depth``, ``description`` and ``metadata``, which this one reports.
+    status : Connection, optional
+        Where the web server sends the camera's status each time it polls it (the session
+        samples the chip temperature from it); its end also says that the server is gone.
     """
 
-    format_name = "replay"
+    format_name = "feed"
 
-    def __init__(self, source: FrameSource, on_frame: Callable[[Frame], None]) -> None:
-        super().__init__(source, maxsize=1)
-        self._on_frame = on_frame
+    def __init__(
+        self,
+        ring: FrameRing,
+        facts: dict[str, Any],
+        status: Connection | None = None,
+        camera: dict[str, Any] | None = None,
+    ) -> None:
+        self._ring = ring
+        self._facts = facts
+        self._status_connection = status
+        self._camera = dict(camera or {})
+        self._server_gone = False
+        self._source = facts["source"]
+        self._shape = tuple(facts["shape"])  # type: ignore[assignment]
+        self._dtype = np.dtype(facts["dtype"])
+        self._frame_rate = facts["frame_rate"]
+        self._bit_depth = facts["bit_depth"]
+        self._extra = {}
+        #: Monotonic time at which the frame last yielded was acquired.
+        self.acquired_at = math.nan
+
+    @classmethod
+    def probe(cls, source: str) -> str | None:
+        """Decline every path: a feed is made by the web app, never opened."""
+        return "a feed is made by the web app's measuring process, not opened"
+
+    @property
+    def description(self) -> str:
+        """The real source's description."""
+        return str(self._facts["description"])
+
+    @property
+    def metadata(self) -> dict[str, Any]:
+        """The real source's metadata."""
+        return dict(self._facts["metadata"])
+
+    def _alive(self) -> bool:
+        self._receive()
+        return not self._server_gone
+
+    def _receive(self) -> None:
+        connection = self._status_connection
+        if connection is None or self._server_gone:
+            return
+        try:
+            while connection.poll():
+                self._camera = connection.recv()
+        except (EOFError, OSError):
+            self._server_gone = True
+
+    def status(self) -> dict[str, Any]:
+        """Return the camera's status as the web server last polled it."""
+        self._receive()
+        return dict(self._camera)
+
+    @property
+    def dropped_frames(self) -> int:
+        """Frames dropped by the ring (the measurement behind) and by the device."""
+        return self._ring.dropped_frames
 
     def __iter__(self) -> Iterator[Frame]:
-        """Yield the recording's frames until its end, `finish` or `close`."""
-        for frame in self._real:
-            if self.finished:
+        """Yield the ring's frames until the web server finishes it."""
+        for frame, acquired in self._ring.frames(self._alive):
+            if self.closed:
                 return
-            self.acquired_at = time.monotonic()
-            self.offered += 1
-            self._on_frame(frame)
+            self.acquired_at = acquired
             yield frame
+
+
+def release(memory: shared_memory.SharedMemory, *, owner: bool) -> None:
+    """Detach from shared memory, and free it for its owner (its name goes at once)."""
+    with contextlib.suppress(BufferError):  # an array still views it: it goes with that
+        memory.close()
+    if owner:
+        memory.unlink()
+
+
+def _number(value: Any) -> float:
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        return math.nan
+    return number if math.isfinite(number) else math.nan

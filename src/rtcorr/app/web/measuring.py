@@ -1,0 +1,401 @@
+"""The web app's measurement in a process of its own: `MeasuringProcess`, `SampleRing`.
+
+The measurement is the same :class:`~rtcorr.app.session.Session` as ``rtcorr measure``,
+writing through the same crash-safe recorder, but in a child process with its own
+Python interpreter: it never waits for the web server's threads. In one process, each
+time the server's thread took the interpreter (the GIL) to answer the page, the
+measuring thread waited; on a small machine its core then idled and it came back to
+cold caches, some 1-2 ms each time: the page cost the measurement 11-16 % on two cores
+(docs/gui.md § Speed).
+
+* Frames come from the server's acquisition thread through a
+  :class:`~rtcorr.app.web.feed.FrameRing` in shared memory.
+* Samples go back through a `SampleRing`, a table in shared memory that the
+  measuring process appends each sample to (a row of floats) and the server reads for the
+  live plots, thinned, whenever the page asks.
+* The camera's status goes to the process through a pipe once a second; the summary (or
+  the error) comes back through another at the end.
+
+Processes come from a fork server where the platform has one: started once, with
+the session's modules imported, it forks a measuring process in milliseconds, so that
+START shows its first point well within a second. Elsewhere (Windows) they are spawned.
+Unlike other multiprocessing children, a measuring process does not import the parent's
+main module: it needs nothing from it, a script's ``__main__`` may be slow to import (a
+web server's), and a script that starts the app need not guard itself with
+``if __name__ == "__main__":``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import multiprocessing
+import multiprocessing.spawn
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from multiprocessing import shared_memory
+from multiprocessing.connection import Connection
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rtcorr.app.session import Limits, Session, SessionSummary
+from rtcorr.app.web.feed import Feed, FrameRing, release
+from rtcorr.core.tracking import Sample
+from rtcorr.io.config import MeasurementConfig
+
+__all__ = ["MeasuringProcess", "SampleRing", "context", "warm_up"]
+
+log = logging.getLogger("rtcorr.gui")
+
+#: Shared memory a sample ring may take, bytes (it then holds fewer than asked).
+SAMPLE_BYTES = 64 * 2**20
+
+# The sample ring's control words.
+_COUNT, _FIRST_TIME, _LAG = range(3)
+_CONTROL = 8
+
+#: The measuring processes' name: the one their main module is kept from.
+PROCESS_NAME = "rtcorr-measurement"
+
+_context_lock = threading.Lock()
+_context: Any = None
+_preparation_data = multiprocessing.spawn.get_preparation_data
+
+
+def _without_main(name: str) -> dict[str, Any]:
+    # What multiprocessing gives a child to prepare itself with, less the parent's main
+    # module for a measuring process: multiprocessing has no option for it, so this
+    # wraps its function, and leaves every other process as it was.
+    data: dict[str, Any] = _preparation_data(name)
+    if name == PROCESS_NAME:
+        data.pop("init_main_from_path", None)
+        data.pop("init_main_from_name", None)
+    return data
+
+
+def context() -> Any:
+    """Return the multiprocessing context measuring processes start from.
+
+    A fork server where the platform has one, with this module imported beforehand;
+    spawning elsewhere.
+    """
+    global _context
+    with _context_lock:
+        if _context is None:
+            multiprocessing.spawn.get_preparation_data = _without_main
+            if "forkserver" in multiprocessing.get_all_start_methods():
+                _context = multiprocessing.get_context("forkserver")
+                _context.set_forkserver_preload([__name__])
+            else:  # pragma: no cover -- Windows
+                _context = multiprocessing.get_context("spawn")
+        return _context
+
+
+def warm_up() -> None:
+    """Start the fork server now (it imports the session's modules, about a second)."""
+    ctx = context()
+    if ctx.get_start_method() == "forkserver":
+        from multiprocessing import forkserver
+
+        forkserver.ensure_running()
+
+
+class SampleRing:
+    """The last samples of a measurement, in shared memory: one writer, many readers.
+
+    Parameters
+    ----------
+    points, extensometers : sequence of str
+        The names, in the order of a sample's arrays.
+    unit : {"px", "mm"}
+        The samples' length unit.
+    rows : int
+        Samples kept (fewer when `SAMPLE_BYTES` would not hold them).
+
+    Notes
+    -----
+    A row is ``frame, time, u…, v…, quality…, x…, y…, dx…, dy…, extension…, strain…``.
+    The writer fills the row, then publishes the count; a reader copies rows and then
+    looks again at the count, keeping only rows the writer cannot have overwritten
+    meanwhile. The ring goes to the measuring process as a `multiprocessing.Process`
+    argument; the process that made it frees it with `close`.
+    """
+
+    def __init__(
+        self,
+        points: Sequence[str],
+        extensometers: Sequence[str],
+        unit: str,
+        rows: int,
+    ) -> None:
+        self.points = tuple(points)
+        self.extensometers = tuple(extensometers)
+        self.unit = unit
+        width = self._width()
+        self.rows = max(1, min(int(rows), (SAMPLE_BYTES // 8 - _CONTROL) // width))
+        self._memory = shared_memory.SharedMemory(
+            create=True, size=8 * (_CONTROL + self.rows * width)
+        )
+        self._owner = True
+        self._map()
+        self._control[:] = 0.0
+        self._control[_FIRST_TIME] = math.nan
+        self._control[_LAG] = math.nan
+
+    def _width(self) -> int:
+        return 2 + 5 * len(self.points) + 4 * len(self.extensometers)
+
+    def _map(self) -> None:
+        buffer = self._memory.buf
+        self._control = np.ndarray((_CONTROL,), np.float64, buffer, 0)
+        self._table = np.ndarray((self.rows, self._width()), np.float64, buffer, 8 * _CONTROL)
+        self._written = 0
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {
+            "name": self._memory.name,
+            "points": self.points,
+            "extensometers": self.extensometers,
+            "unit": self.unit,
+            "rows": self.rows,
+        }
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.points = state["points"]
+        self.extensometers = state["extensometers"]
+        self.unit = state["unit"]
+        self.rows = state["rows"]
+        self._memory = shared_memory.SharedMemory(name=state["name"])
+        self._owner = False
+        self._map()
+
+    def close(self) -> None:
+        """Detach from the shared memory; the process that made the ring also frees it."""
+        if self._control is None:
+            return
+        self._control = self._table = None  # type: ignore[assignment]
+        release(self._memory, owner=self._owner)
+
+    # -- the writer: the measuring process -----------------------------------------------
+
+    def append(self, sample: Sample, acquired: float) -> None:
+        """Add a sample; `acquired` is when its frame was acquired (monotonic s)."""
+        count = self._written
+        row = self._table[count % self.rows]
+        np.concatenate(
+            (
+                (sample.frame, sample.time),
+                sample.u,
+                sample.v,
+                sample.quality,
+                sample.x,
+                sample.y,
+                sample.dx,
+                sample.dy,
+                sample.extension,
+                sample.strain,
+            ),
+            out=row,
+        )
+        if count == 0:
+            self._control[_FIRST_TIME] = sample.time
+        self._control[_LAG] = time.monotonic() - acquired
+        self._written = count + 1
+        self._control[_COUNT] = count + 1
+
+    # -- the readers: the web server -----------------------------------------------------
+
+    # A reader takes its own reference to the arrays: another thread may close the ring
+    # meanwhile (a new measurement), and the mapping then stays until the reader is done.
+
+    def _read(self, word: int, empty: float) -> float:
+        control = self._control
+        return empty if control is None else float(control[word])
+
+    @property
+    def count(self) -> int:
+        """Samples written so far (0 once closed)."""
+        return int(self._read(_COUNT, 0.0))
+
+    @property
+    def first_time(self) -> float:
+        """The time stamp of the first sample (NaN before it)."""
+        return self._read(_FIRST_TIME, math.nan)
+
+    @property
+    def lag(self) -> float:
+        """Seconds from acquiring the last sample's frame to its row written."""
+        return self._read(_LAG, math.nan)
+
+    def since(self, start: int, most: int) -> tuple[int, np.ndarray]:
+        """Return ``(count, rows)``: the samples after the first `start`, thinned to `most`.
+
+        The rows are evenly spread over the new samples still in the ring, the newest
+        always among them.
+        """
+        control, table = self._control, self._table
+        if control is None or table is None:
+            return 0, np.empty((0, self._width()))
+        count = int(control[_COUNT])
+        new = max(0, min(count - max(start, 0), self.rows))
+        if new == 0:
+            return count, np.empty((0, table.shape[1]))
+        numbers = np.arange(count - new, count)
+        if new > most:
+            numbers = numbers[np.unique(np.linspace(0, new - 1, most).round().astype(int))]
+        rows = table[numbers % self.rows]  # a copy: fancy indexing
+        # Rows the writer may have overwritten while they were copied are left out.
+        keep = numbers >= int(control[_COUNT]) - self.rows
+        return count, rows[keep]
+
+    def columns(self, rows: np.ndarray) -> dict[str, Any]:
+        """Split rows into ``frame``, ``time`` and each field's (rows, gauges) block."""
+        p, e = len(self.points), len(self.extensometers)
+        blocks: dict[str, Any] = {"frame": rows[:, 0], "time": rows[:, 1]}
+        at = 2
+        for key in ("u", "v", "quality", "x", "y"):
+            blocks[key] = rows[:, at : at + p]
+            at += p
+        for key in ("dx", "dy", "extension", "strain"):
+            blocks[key] = rows[:, at : at + e]
+            at += e
+        return blocks
+
+
+@dataclass
+class Job:
+    """What the measuring process is given: everything a `Session` needs, picklable."""
+
+    config: MeasurementConfig
+    folder: Path
+    limits: Limits
+    save_frames: bool
+    facts: dict[str, Any]
+    camera: dict[str, Any]
+
+
+class MeasuringProcess:
+    """A measurement running in a child process, as the web server sees it.
+
+    Parameters
+    ----------
+    job : Job
+        The session to run.
+    frames : FrameRing
+        Where the acquisition thread puts the frames.
+    samples : SampleRing
+        Where the samples come back.
+
+    Notes
+    -----
+    `start` starts the process; a thread waits for its end and then calls `on_end`
+    with ``(summary, error)``. The process ends by itself when the ring is finished and
+    drained; `terminate` ends it at once (the recorder's rows so far stay on disk).
+    """
+
+    def __init__(self, job: Job, frames: FrameRing, samples: SampleRing) -> None:
+        ctx = context()
+        self.job = job
+        self.frames = frames
+        self.samples = samples
+        self._status_reader, self._status_writer = ctx.Pipe(duplex=False)
+        self._result_reader, self._result_writer = ctx.Pipe(duplex=False)
+        self.process = ctx.Process(
+            target=_run,
+            args=(job, frames, samples, self._status_reader, self._result_writer),
+            name=PROCESS_NAME,
+            daemon=True,
+        )
+        self.summary: SessionSummary | None = None
+        self.error: str | None = None
+        self.done = threading.Event()
+        self._watcher: threading.Thread | None = None
+        self._send_lock = threading.Lock()
+
+    def start(self, on_end: Any = None) -> None:
+        """Start the process, and the thread that waits for its end."""
+        self.process.start()
+        # The child's ends belong to the child now; closing ours lets us see it go.
+        self._status_reader.close()
+        self._result_writer.close()
+        self._watcher = threading.Thread(
+            target=self._wait, args=(on_end,), name="rtcorr-measurement-watch", daemon=True
+        )
+        self._watcher.start()
+
+    def _wait(self, on_end: Any) -> None:
+        try:
+            kind, value = self._result_reader.recv()
+        except (EOFError, OSError):
+            kind, value = "failed", None
+        self.process.join(timeout=30)
+        if kind == "done":
+            self.summary = value
+        else:
+            self.error = value or (
+                f"the measuring process ended unexpectedly (exit code {self.process.exitcode})"
+            )
+        # The acquisition thread stops offering frames to a process that is gone.
+        self.frames.finish()
+        self._result_reader.close()
+        with self._send_lock:
+            self._status_writer.close()
+        self.done.set()
+        if on_end is not None:
+            on_end(self)
+
+    def send_status(self, status: dict[str, Any]) -> None:
+        """Give the process the camera's status just polled (the chip temperature)."""
+        with self._send_lock:
+            if self.done.is_set():
+                return
+            with contextlib.suppress(OSError, ValueError):  # the process has just ended
+                self._status_writer.send(status)
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Wait for the end; return True when it came."""
+        return self.done.wait(timeout)
+
+    def terminate(self) -> None:
+        """End the process now."""
+        if self.process.is_alive():
+            self.process.terminate()
+
+
+def _run(
+    job: Job,
+    frames: FrameRing,
+    samples: SampleRing,
+    status: Connection,
+    result: Connection,
+) -> None:
+    """Run the session in the measuring process; send back its summary or its error."""
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    feed = Feed(frames, job.facts, status, camera=job.camera)
+
+    def on_sample(sample: Sample) -> None:
+        samples.append(sample, feed.acquired_at)
+
+    session = Session(
+        feed,
+        job.config,
+        job.folder,
+        limits=job.limits,
+        save_frames=job.save_frames,
+        listeners=[on_sample],
+    )
+    try:
+        summary = session.run()
+    except BaseException as error:  # told to the web server, which shows it
+        log.exception("the measurement failed")
+        result.send(("failed", f"{type(error).__name__}: {error}"))
+    else:
+        result.send(("done", summary))
+    finally:
+        # The shared memory is left to the web server, which made it; this process ends.
+        result.close()
