@@ -23,9 +23,9 @@ from rtcorr.app.web.controller import (
     NotFoundError,
     View,
 )
-from rtcorr.app.web.feed import Feed, FrameRing, SourceClosedByServerError
+from rtcorr.app.web.feed import Feed, FrameRing, SourceClosedByServerError, facts_of
 from rtcorr.io.config import load_config
-from rtcorr.io.sources import Frame, FrameSource, open_source
+from rtcorr.io.sources import Frame, FrameSequence, FrameSource, open_source
 
 STREAM = "synthetic:?motion=translation&velocity_u=4&size=320x240&fps=50&noise=0.5"
 RECORDING = "synthetic:?motion=translation&velocity_v=-5&size=320x240&fps=50&frames=30"
@@ -268,8 +268,40 @@ def test_the_measurement_closes_its_results_when_the_server_dies(tmp_path: Path)
     assert "server ended" in results.meta["error"]
 
 
-def test_a_recording_is_measured_from_its_first_frame(tmp_path: Path) -> None:
-    with Controller(RECORDING, out=tmp_path) as controller:
+class _Recording(FrameSequence):
+    """A recording made in memory; with `lock`, one that cannot be pickled."""
+
+    format_name = "memory"
+
+    def __init__(self, lock: bool = False) -> None:
+        inner = open_source(RECORDING)
+        self._frames = [inner.get_frame(k) for k in range(len(inner))]
+        self._source = "memory:test"
+        self._shape = inner.shape
+        self._dtype = inner.dtype
+        self._frame_rate = inner.frame_rate
+        self._extra = {}
+        self.lock = threading.Lock() if lock else None
+
+    @classmethod
+    def probe(cls, source: str) -> str | None:
+        return "made in the test"
+
+    def __len__(self) -> int:
+        return len(self._frames)
+
+    def _read(self, index: int) -> Frame:
+        return self._frames[index]
+
+
+@pytest.mark.parametrize(
+    "given",
+    ["text", "object", "unpicklable"],
+    ids=["opened-again-by-the-process", "pickled-to-the-process", "read-into-the-ring"],
+)
+def test_a_recording_is_measured_from_its_first_frame(tmp_path: Path, given: str) -> None:
+    source = RECORDING if given == "text" else _Recording(lock=given == "unpicklable")
+    with Controller(source, out=tmp_path) as controller:
         assert controller.wait_for_frame().index == 0
         assert controller.source_info()["kind"] == "recording"
         controller.add_point(160, 120)
@@ -282,11 +314,28 @@ def test_a_recording_is_measured_from_its_first_frame(tmp_path: Path) -> None:
         assert results.frame.tolist() == list(range(30))
         truth = -5.0 * results.frame / 50.0
         assert np.max(np.abs(results["p1_v"] - truth)) < 0.03
+        assert results.meta["source"]["description"] == controller.source_info()["description"]
         # Again: a second measurement of the same recording.
         controller.start_measurement()
         _wait(lambda: not controller.measuring)
         assert len(read_results(controller.measurement_status()["folder"])) == 30
         assert len(controller.measurements()) == 2
+
+
+def test_the_live_view_shows_a_recording_as_its_process_reads_it(tmp_path: Path) -> None:
+    slow = RECORDING.replace("frames=30", "frames=100000")
+    with Controller(slow, out=tmp_path) as controller:
+        controller.wait_for_frame()
+        controller.add_point(160, 120)
+        controller.start_measurement()
+        _wait(lambda: controller.progress()[1] >= 200)
+        _wait(lambda: controller.latest().index > 0)
+        shown = controller.latest()
+        # The frame shown is the recording's own frame, whole.
+        assert np.array_equal(shown.image, open_source(slow).get_frame(shown.index).image)
+        _wait(lambda: controller.source_info()["fps"] not in (None, 0))
+        controller.stop_measurement()
+        assert controller.measurement_status()["status"] == "complete"
 
 
 def test_the_ring_counts_what_it_drops_and_gives_frames_in_order() -> None:
@@ -299,7 +348,7 @@ def test_the_ring_counts_what_it_drops_and_gives_frames_in_order() -> None:
         assert ring.depth == 2
         ring.count_device_drops(4)
         ring.finish()
-        feed = Feed(ring, _facts(source))
+        feed = Feed(ring, facts_of(source))
         read = [(f.index, f.time, f.image.copy()) for f in feed]
         assert [(index, t) for index, t, _ in read] == [(0, 0.0), (1, 0.02)]
         assert all(np.array_equal(image, frames[k].image) for k, (_, _, image) in enumerate(read))
@@ -310,6 +359,7 @@ def test_the_ring_counts_what_it_drops_and_gives_frames_in_order() -> None:
         assert feed.dtype == source.dtype
     finally:
         ring.close()
+        ring.unlink()
     assert ring.closed
     assert ring.finished
     assert ring.depth == 0
@@ -323,7 +373,7 @@ def test_the_ring_passes_unreadable_frames_and_temperatures() -> None:
         ring.offer(Frame(1, 0.1, None, error="a torn frame"))
         ring.offer(Frame(2, 0.2, np.zeros((10, 10), np.uint8)))
         ring.finish()
-        good, torn, small = list(Feed(ring, _facts(open_source(STREAM))))
+        good, torn, small = list(Feed(ring, facts_of(open_source(STREAM))))
         assert good.metadata == {"temperature_c": 40.5}
         assert good.image[0, 0] == 7
         assert torn.image is None
@@ -332,6 +382,7 @@ def test_the_ring_passes_unreadable_frames_and_temperatures() -> None:
         assert "size differs" in small.error
     finally:
         ring.close()
+        ring.unlink()
 
 
 def test_a_feed_whose_server_is_gone_raises() -> None:
@@ -340,24 +391,13 @@ def test_a_feed_whose_server_is_gone_raises() -> None:
     writer.send({"temperature_c": 39.0})
     writer.close()
     try:
-        feed = Feed(ring, _facts(open_source(STREAM)), reader)
+        feed = Feed(ring, facts_of(open_source(STREAM)), reader)
         with pytest.raises(SourceClosedByServerError, match="server ended"):
             list(feed)
         assert feed.status() == {"temperature_c": 39.0}
     finally:
         ring.close()
-
-
-def _facts(source: FrameSource) -> dict:
-    return {
-        "source": source.source,
-        "shape": source.shape,
-        "dtype": source.dtype.str,
-        "frame_rate": source.frame_rate,
-        "bit_depth": source.bit_depth,
-        "description": source.description,
-        "metadata": source.metadata,
-    }
+        ring.unlink()
 
 
 def test_preview_is_down_scaled_to_the_canvas(controller: Controller) -> None:

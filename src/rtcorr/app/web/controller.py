@@ -38,6 +38,7 @@ import datetime
 import json
 import logging
 import math
+import pickle
 import re
 import struct
 import threading
@@ -51,7 +52,7 @@ from typing import Any
 import numpy as np
 
 from rtcorr.app.session import Limits
-from rtcorr.app.web.feed import FrameRing, ring_slots
+from rtcorr.app.web.feed import FrameRing, facts_of, ring_slots
 from rtcorr.app.web.measuring import Job, MeasuringProcess, SampleRing, context, warm_up
 from rtcorr.core.errors import DegenerateSubsetWarning, InvalidInputError, RtcorrError
 from rtcorr.core.gauges import Extensometer, Point, Scale
@@ -101,6 +102,9 @@ FOCUS_INTERVAL = 0.5
 FOCUS_INTERVAL_MEASURING = 2.0
 #: Seconds between two polls of the camera's status.
 STATUS_INTERVAL = 1.0
+#: Seconds between two frames of a recording that its measuring process hands to the live
+#: view: the view's fastest rate.
+LIVE_VIEW_INTERVAL = 1 / 15
 #: The displacement noise above which a subset counts as too plain, px.
 PLAIN_CRLB = 0.01
 _NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]{0,63}$")
@@ -304,6 +308,8 @@ class Controller:
         settings: Settings | None = None,
     ) -> None:
         self._source = source if isinstance(source, FrameSource) else open_source(source)
+        # What a measuring process opens a recording from itself: the text it was opened from.
+        self._opened_from = None if isinstance(source, FrameSource) else source
         self.source_text = self._source.source
         self.recording = isinstance(self._source, FrameSequence)
         self.out = Path(out)
@@ -380,6 +386,7 @@ class Controller:
                 measurement.samples.close()
             if not self._thread or not self._thread.is_alive():
                 measurement.frames.close()
+            measurement.frames.unlink()
 
     def __enter__(self) -> Controller:
         return self.start()
@@ -473,12 +480,29 @@ class Controller:
             if measurement is None:
                 continue
             ring = measurement.frames
-            for frame in source:
-                if self._stop.is_set() or not ring.offer(frame, block=True):
-                    break
-                self._show(frame)
+            if measurement.process.job.recording is not None:
+                self._show_published(measurement)
+            else:
+                for frame in source:
+                    if self._stop.is_set() or not ring.offer(frame, block=True):
+                        break
+                    self._show(frame)
             ring.finish()
             ring.close()
+
+    def _show_published(self, measurement: _Measurement) -> None:
+        # The measuring process reads the recording: the live view shows what it publishes.
+        ring, read = measurement.frames, 0
+        while not self._stop.is_set():
+            last = ring.finished
+            frame = ring.published()
+            self._frames_seen += ring.read - read
+            read = ring.read
+            if frame is not None:
+                self._latest = frame
+            if last:
+                return
+            self._stop.wait(LIVE_VIEW_INTERVAL)
 
     def _show_first_readable(self, source: FrameSequence) -> None:
         for index in range(len(source)):
@@ -1084,21 +1108,15 @@ class Controller:
                 folder=self.project_folder / stamp,
                 limits=Limits(rate=settings.rate),
                 save_frames=settings.save_frames,
-                facts={
-                    "source": source.source,
-                    "shape": source.shape,
-                    "dtype": source.dtype.str,
-                    "frame_rate": source.frame_rate,
-                    "bit_depth": source.bit_depth,
-                    "description": source.description,
-                    "metadata": source.metadata,
-                },
+                facts=facts_of(source),
                 camera=dict(self._camera),
+                recording=self._recording_for_process() if self.recording else None,
             )
             frames = FrameRing(
                 source.shape,
                 source.dtype,
-                ring_slots(source.shape, source.dtype),
+                # A recording read by the measuring process: one slot, for the live view.
+                1 if job.recording is not None else ring_slots(source.shape, source.dtype),
                 context=context(),
             )
             samples = SampleRing(
@@ -1121,6 +1139,7 @@ class Controller:
                 process.start(on_end=lambda _: self._ended_measurement(measurement))
             except BaseException:
                 frames.close()
+                frames.unlink()
                 samples.close()
                 raise
             with self._ring_lock:
@@ -1134,6 +1153,18 @@ class Controller:
                 self._begin.set()
             self._changed()
             return self.measurement_status()
+
+    def _recording_for_process(self) -> str | FrameSource | None:
+        # The measuring process opens the recording again from its text, or unpickles
+        # it; one that cannot go (an open file object) is read here into the ring.
+        if self._opened_from is not None:
+            return self._opened_from
+        try:
+            pickle.dumps(self._source)
+        except Exception:  # any object: what pickle raises varies
+            log.info("%s cannot be pickled: read into the ring", self._source.description)
+            return None
+        return self._source
 
     def _ended_measurement(self, measurement: _Measurement) -> None:
         # On the thread that watched the measuring process.

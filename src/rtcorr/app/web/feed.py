@@ -8,8 +8,15 @@ ring through a `Feed`, the source of its :class:`~rtcorr.app.session.Session`.
 
 A live stream is never waited for: when the measurement falls behind and every slot is
 full, the frame is dropped and counted (the count goes to the status line and to
-``meta.json``), never lost silently. A recording is read by the same thread from its
-first frame, waiting for a free slot: nothing is dropped.
+``meta.json``), never lost silently.
+
+A recording (a file) is read by the measuring process itself, through a `Replay`, from
+its first frame to its end, as ``rtcorr measure`` reads it: no frame goes through the
+ring and none is dropped. The ring's one slot then carries the other way the frame the
+live view shows, copied only when the server asks for one (`publish`, `published`). A
+recording that cannot be opened again there (an object made in memory that cannot be
+pickled) is read by the acquisition thread into the ring instead, waiting for free
+slots.
 
 The measuring process reads each frame in place, without a copy: a slot is given back
 when the session asks for the next frame, by which time it is done with the last one
@@ -31,7 +38,7 @@ import numpy as np
 
 from rtcorr.io.sources import Frame, FrameSource
 
-__all__ = ["Feed", "FrameRing", "SourceClosedByServerError", "ring_slots"]
+__all__ = ["Feed", "FrameRing", "Replay", "SourceClosedByServerError", "facts_of", "ring_slots"]
 
 #: Shared memory the frame slots may take, bytes.
 RING_BYTES = 64 * 2**20
@@ -39,8 +46,8 @@ RING_BYTES = 64 * 2**20
 POLL = 0.05
 
 # The control words, float64 (exact for counts below 2**53).
-_HEAD, _TAIL, _FINISHED, _DROPPED, _DEVICE_DROPPED = range(5)
-_CONTROL = 8
+_HEAD, _TAIL, _FINISHED, _DROPPED, _DEVICE_DROPPED, _WANTED, _PUBLISHED, _READ = range(8)
+_CONTROL = 16
 # Each slot's facts: frame index, time, acquired (monotonic s), chip temperature, state.
 _INDEX, _TIME, _ACQUIRED, _TEMPERATURE, _STATE = range(5)
 _FACTS = 5
@@ -119,6 +126,7 @@ class FrameRing:
         self.dropped = 0
         #: Frames written.
         self.offered = 0
+        self._taken_published = 0
 
     def _layout(self) -> tuple[int, int, int]:
         facts = _CONTROL * 8
@@ -157,6 +165,7 @@ class FrameRing:
         self._map()
         self.dropped = 0
         self.offered = 0
+        self._taken_published = 0
 
     # -- the writer ----------------------------------------------------------------------
 
@@ -237,16 +246,64 @@ class FrameRing:
             control[_FINISHED] = 1.0
 
     def close(self) -> None:
-        """Let go of the shared memory (idempotent); the writer also frees it.
+        """Let go of this side's mapping of the shared memory (idempotent).
 
-        The reader's mapping stays valid: a measuring process still draining the ring
-        reads on. Only the writer may close while frames are offered: `offer` is not
+        Only the writer's thread may close while frames are offered: `offer` is not
         guarded against a concurrent close.
         """
         if self._control is None:
             return
         self._control = self._facts = self._images = None  # type: ignore[assignment]
-        release(self._memory, owner=self._owner)
+        with contextlib.suppress(BufferError):  # a frame still views it: it goes with that
+            self._memory.close()
+
+    def unlink(self) -> None:
+        """Free the shared memory once both sides have closed it (its maker, idempotent).
+
+        Only after the reader has attached, that is once its process has ended (or
+        failed to start): before, it would find no such memory.
+        """
+        if self._owner:
+            self._owner = False
+            self._memory.unlink()
+
+    # -- the live view of a recording that the measuring process reads --------------------
+
+    def publish(self, frame: Frame) -> None:
+        """Count a frame read and, when the server asked for one, copy it to slot 0."""
+        control = self._control
+        control[_READ] += 1
+        image = frame.image
+        if control[_WANTED] and image is not None and image.shape == self.shape:
+            np.copyto(self._images[0], image, casting="unsafe")
+            facts = self._facts[0]
+            facts[_INDEX] = frame.index
+            facts[_TIME] = frame.time
+            control[_WANTED] = 0.0
+            control[_PUBLISHED] += 1
+
+    @property
+    def read(self) -> int:
+        """Frames the measuring process has read itself (0 once closed)."""
+        control = self._control
+        return 0 if control is None else int(control[_READ])
+
+    def published(self) -> Frame | None:
+        """Return a copy of the frame last published, if a new one came; ask for the next.
+
+        The copy is taken only between the process's answer and the next request, so
+        that it never reads a slot being written.
+        """
+        control = self._control
+        if control is None or control[_WANTED]:
+            return None
+        frame = None
+        if control[_PUBLISHED] > self._taken_published:
+            self._taken_published = int(control[_PUBLISHED])
+            facts = self._facts[0]
+            frame = Frame(int(facts[_INDEX]), float(facts[_TIME]), self._images[0].copy())
+        control[_WANTED] = 1.0
+        return frame
 
     # -- the reader ----------------------------------------------------------------------
 
@@ -400,12 +457,71 @@ class Feed(FrameSource):
             yield frame
 
 
-def release(memory: shared_memory.SharedMemory, *, owner: bool) -> None:
-    """Detach from shared memory, and free it for its owner (its name goes at once)."""
-    with contextlib.suppress(BufferError):  # an array still views it: it goes with that
-        memory.close()
-    if owner:
-        memory.unlink()
+class Replay(Feed):
+    """The measuring process's source for a recording: the recording, read here.
+
+    Parameters
+    ----------
+    source : FrameSource
+        The recording, opened in this process; the feed closes it.
+    ring : FrameRing
+        Where the frames the live view asks for are published, and where the server says
+        to stop (`FrameRing.finish`).
+    status : Connection, optional
+        As for `Feed`: its end says that the server is gone.
+    """
+
+    format_name = "replay"
+
+    def __init__(
+        self, source: FrameSource, ring: FrameRing, status: Connection | None = None
+    ) -> None:
+        super().__init__(ring, facts_of(source), status)
+        self._real = source
+
+    def status(self) -> dict[str, Any]:
+        """Return the recording's status (a file's: empty)."""
+        self._receive()
+        return self._real.status()
+
+    @property
+    def dropped_frames(self) -> int:
+        """None: a recording waits for its measurement."""
+        return 0
+
+    def __iter__(self) -> Iterator[Frame]:
+        """Yield the recording's frames until its end, or until the server finishes."""
+        ring = self._ring
+        checked = time.monotonic()
+        for frame in self._real:
+            if self.closed or ring.finished:
+                return
+            now = time.monotonic()
+            self.acquired_at = now
+            if now - checked > 1.0:  # an orphan stops within a second
+                checked = now
+                if not self._alive():
+                    raise SourceClosedByServerError(
+                        "the rtcorr gui server ended while measuring; the results so far are kept"
+                    )
+            ring.publish(frame)
+            yield frame
+
+    def _close(self) -> None:
+        self._real.close()
+
+
+def facts_of(source: FrameSource) -> dict[str, Any]:
+    """Return what a `Feed` reports of `source`: its text, shape, rate, description..."""
+    return {
+        "source": source.source,
+        "shape": source.shape,
+        "dtype": source.dtype.str,
+        "frame_rate": source.frame_rate,
+        "bit_depth": source.bit_depth,
+        "description": source.description,
+        "metadata": source.metadata,
+    }
 
 
 def _number(value: Any) -> float:

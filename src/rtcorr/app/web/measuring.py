@@ -8,8 +8,10 @@ measuring thread waited; on a small machine its core then idled and it came back
 cold caches, some 1-2 ms each time: the page cost the measurement 11-16 % on two cores
 (docs/gui.md § Speed).
 
-* Frames come from the server's acquisition thread through a
-  :class:`~rtcorr.app.web.feed.FrameRing` in shared memory.
+* Frames of a live stream come from the server's acquisition thread through a
+  :class:`~rtcorr.app.web.feed.FrameRing` in shared memory; a recording is read by the
+  measuring process itself (:class:`~rtcorr.app.web.feed.Replay`), as ``rtcorr measure``
+  reads it, and only the frames the live view shows go back.
 * Samples go back through a `SampleRing`, a table in shared memory that the
   measuring process appends each sample to (a row of floats) and the server reads for the
   live plots, thinned, whenever the page asks.
@@ -44,9 +46,10 @@ from typing import Any
 import numpy as np
 
 from rtcorr.app.session import Limits, Session, SessionSummary
-from rtcorr.app.web.feed import Feed, FrameRing, release
+from rtcorr.app.web.feed import Feed, FrameRing, Replay
 from rtcorr.core.tracking import Sample
 from rtcorr.io.config import MeasurementConfig
+from rtcorr.io.sources import FrameSource, open_source
 
 __all__ = ["MeasuringProcess", "SampleRing", "context", "warm_up"]
 
@@ -179,7 +182,10 @@ class SampleRing:
         if self._control is None:
             return
         self._control = self._table = None  # type: ignore[assignment]
-        release(self._memory, owner=self._owner)
+        with contextlib.suppress(BufferError):  # a reader's copy in flight views it
+            self._memory.close()
+        if self._owner:
+            self._memory.unlink()
 
     # -- the writer: the measuring process -----------------------------------------------
 
@@ -269,7 +275,11 @@ class SampleRing:
 
 @dataclass
 class Job:
-    """What the measuring process is given: everything a `Session` needs, picklable."""
+    """What the measuring process is given: everything a `Session` needs, picklable.
+
+    ``recording`` is the recording the process reads itself: the text it is opened from,
+    or a picklable source; None for frames that come through the ring.
+    """
 
     config: MeasurementConfig
     folder: Path
@@ -277,6 +287,7 @@ class Job:
     save_frames: bool
     facts: dict[str, Any]
     camera: dict[str, Any]
+    recording: str | FrameSource | None = None
 
 
 class MeasuringProcess:
@@ -293,6 +304,9 @@ class MeasuringProcess:
 
     Notes
     -----
+    The rings must outlive the process: the frame ring is freed here when it ends
+    (`FrameRing.unlink`), the sample ring by its maker, who reads it after the end.
+
     `start` starts the process; a thread waits for its end and then calls `on_end`
     with ``(summary, error)``. The process ends by itself when the ring is finished and
     drained; `terminate` ends it at once (the recorder's rows so far stay on disk).
@@ -340,8 +354,10 @@ class MeasuringProcess:
             self.error = value or (
                 f"the measuring process ended unexpectedly (exit code {self.process.exitcode})"
             )
-        # The acquisition thread stops offering frames to a process that is gone.
+        # The acquisition thread stops offering frames to a process that is gone, and
+        # lets go of its mapping when it sees that; the memory's name can go now.
         self.frames.finish()
+        self.frames.unlink()
         self._result_reader.close()
         with self._send_lock:
             self._status_writer.close()
@@ -376,7 +392,14 @@ def _run(
 ) -> None:
     """Run the session in the measuring process; send back its summary or its error."""
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    feed = Feed(frames, job.facts, status, camera=job.camera)
+    feed: Feed
+    if job.recording is None:
+        feed = Feed(frames, job.facts, status, camera=job.camera)
+    else:
+        recording = job.recording
+        if isinstance(recording, str):
+            recording = open_source(recording)
+        feed = Replay(recording, frames, status)
 
     def on_sample(sample: Sample) -> None:
         samples.append(sample, feed.acquired_at)

@@ -516,16 +516,16 @@ def create_app(controller: Controller, token: str | None = None) -> FastAPI:
         tick = 0
         try:
             while not listener.done():
-                # Each tick takes the GIL from the measuring thread a few times, and on a
-                # small machine each time costs it 1-2 ms (docs/gui.md,
-                # Speed): the loop ticks no faster than the page's live view, or the
-                # status, needs. Previews go every `frames`th tick, status and samples
-                # every `every`th.
+                # Each tick costs this process CPU and takes the GIL from the thread
+                # that hands the measurement its frames; on a small machine that CPU is
+                # the measurement's too (docs/gui.md, Speed): the loop ticks no faster
+                # than the page's live view, or the status, needs. Previews go every
+                # `frames`th tick, status and samples every `every`th.
                 frames = max(1, round(STATUS_RATE / client["fps"]))
                 rate = client["fps"] * frames
                 every = max(1, round(rate / STATUS_RATE))
                 # Cheap calls (a strided view, a few dicts) run inline: a thread hop per
-                # tick would cost the measuring thread more, in switches of the GIL.
+                # tick would cost more than they do.
                 data = None
                 # A new view (zoom, pan, resize) is drawn at the next tick.
                 if tick % frames == 0 or client["frame"] is None:
