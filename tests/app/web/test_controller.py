@@ -296,14 +296,21 @@ class _Recording(FrameSequence):
 
 @pytest.mark.parametrize(
     "given",
-    ["text", "object", "unpicklable"],
+    ["text", "object", "own-class"],
     ids=["opened-again-by-the-process", "pickled-to-the-process", "read-into-the-ring"],
 )
 def test_a_recording_is_measured_from_its_first_frame(tmp_path: Path, given: str) -> None:
-    source = RECORDING if given == "text" else _Recording(lock=given == "unpicklable")
-    with Controller(source, out=tmp_path) as controller:
+    sources = {
+        "text": lambda: RECORDING,
+        "object": lambda: open_source(RECORDING),
+        # A class of the test's own (imported here by its path) holding a lock.
+        "own-class": lambda: _Recording(lock=True),
+    }
+    with Controller(sources[given](), out=tmp_path) as controller:
         assert controller.wait_for_frame().index == 0
         assert controller.source_info()["kind"] == "recording"
+        # Which way the frames go: read by the measuring process, or through the ring.
+        assert (controller._recording_for_process() is None) == (given == "own-class")
         controller.add_point(160, 120)
         controller.start_measurement()
         _wait(lambda: not controller.measuring)
@@ -329,7 +336,8 @@ def test_the_live_view_shows_a_recording_as_its_process_reads_it(tmp_path: Path)
         controller.add_point(160, 120)
         controller.start_measurement()
         _wait(lambda: controller.progress()[1] >= 200)
-        _wait(lambda: controller.latest().index > 0)
+        # A frame is handed back when a preview asks for it: none is copied for no page.
+        _wait(lambda: controller.preview() is not None and controller.latest().index > 0)
         shown = controller.latest()
         # The frame shown is the recording's own frame, whole.
         assert np.array_equal(shown.image, open_source(slow).get_frame(shown.index).image)

@@ -8,8 +8,8 @@ HTTP and scripts may use it directly:
   the live view's latest frame and, while a measurement runs, is offered to its
   :class:`~rtcorr.app.web.feed.FrameRing` (dropped and counted when the measurement
   cannot keep up). A recording (a sized file) shows its first frame while the gauges are
-  placed; START reads it from that frame to its end into the ring at full speed, nothing
-  dropped;
+  placed; START has the measuring process read it from that frame to its end at full
+  speed, nothing dropped, and the live view shows the frames it hands back;
 * the **measurement** is a :class:`~rtcorr.app.session.Session` in a process of its own
   (:mod:`rtcorr.app.web.measuring`), writing through the same crash-safe recorder as
   ``rtcorr measure``; it appends each sample to a ring in shared memory, which the page
@@ -35,12 +35,14 @@ from __future__ import annotations
 
 import collections
 import datetime
+import importlib.machinery
 import json
 import logging
 import math
 import pickle
 import re
 import struct
+import sys
 import threading
 import time
 import warnings
@@ -102,9 +104,6 @@ FOCUS_INTERVAL = 0.5
 FOCUS_INTERVAL_MEASURING = 2.0
 #: Seconds between two polls of the camera's status.
 STATUS_INTERVAL = 1.0
-#: Seconds between two frames of a recording that its measuring process hands to the live
-#: view: the view's fastest rate.
-LIVE_VIEW_INTERVAL = 1 / 15
 #: The displacement noise above which a subset counts as too plain, px.
 PLAIN_CRLB = 0.01
 _NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]{0,63}$")
@@ -337,6 +336,7 @@ class Controller:
         self._measurement: _Measurement | None = None
         self._measurement_number = 0
         self._ring_lock = threading.Lock()
+        self._publish_lock = threading.Lock()
         self._begin = threading.Event()
         self._rate_mark = (time.monotonic(), 0)
         self._rate = math.nan
@@ -468,7 +468,8 @@ class Controller:
                     measurement.process.send_status(self._camera)
 
     def _acquire_recording(self) -> None:
-        # A recording is shown at its first frame; START reads it from there into the ring.
+        # A recording is shown at its first frame; then, for each START, the frames its
+        # measuring process hands back (or, for one it cannot open, all of them, here).
         source = self._source
         assert isinstance(source, FrameSequence)
         self._show_first_readable(source)
@@ -481,28 +482,35 @@ class Controller:
                 continue
             ring = measurement.frames
             if measurement.process.job.recording is not None:
-                self._show_published(measurement)
+                self._count_read(ring)
             else:
                 for frame in source:
                     if self._stop.is_set() or not ring.offer(frame, block=True):
                         break
                     self._show(frame)
             ring.finish()
-            ring.close()
+            with self._publish_lock:
+                self._show_published(ring)
+                ring.close()
 
-    def _show_published(self, measurement: _Measurement) -> None:
-        # The measuring process reads the recording: the live view shows what it publishes.
-        ring, read = measurement.frames, 0
+    def _count_read(self, ring: FrameRing) -> None:
+        # The measuring process reads the recording: count its frames for the fps shown.
+        read = 0
         while not self._stop.is_set():
             last = ring.finished
-            frame = ring.published()
             self._frames_seen += ring.read - read
             read = ring.read
-            if frame is not None:
-                self._latest = frame
             if last:
                 return
-            self._stop.wait(LIVE_VIEW_INTERVAL)
+            self._stop.wait(STATUS_INTERVAL / 4)
+
+    def _show_published(self, ring: FrameRing) -> None:
+        # The live view of a recording that its measuring process reads: the frame it
+        # handed back, and a request for the next. Asked only when a preview is wanted,
+        # so that with no page open neither process copies a frame. Under _publish_lock.
+        frame = ring.published()
+        if frame is not None:
+            self._latest = frame
 
     def _show_first_readable(self, source: FrameSequence) -> None:
         for index in range(len(source)):
@@ -1156,13 +1164,23 @@ class Controller:
 
     def _recording_for_process(self) -> str | FrameSource | None:
         # The measuring process opens the recording again from its text, or unpickles
-        # it; one that cannot go (an open file object) is read here into the ring.
+        # it; one that cannot go is read here into the ring: an open file object, or
+        # one whose class the process cannot import (a script's own, which lives in its
+        # __main__; a module found only by the way it was imported here).
         if self._opened_from is not None:
             return self._opened_from
+        module = type(self._source).__module__
+        top = module.partition(".")[0]
+        if module == "__main__" or (
+            top not in sys.stdlib_module_names
+            and importlib.machinery.PathFinder.find_spec(top, sys.path) is None
+        ):
+            log.info("%s: its class cannot be imported again; read here", module)
+            return None
         try:
             pickle.dumps(self._source)
         except Exception:  # any object: what pickle raises varies
-            log.info("%s cannot be pickled: read into the ring", self._source.description)
+            log.info("%s cannot be pickled: read here", self._source.description)
             return None
         return self._source
 
@@ -1474,6 +1492,15 @@ class Controller:
             `PREVIEW_HEADER` and then 8-bit grey pixels, ``width * height`` bytes; the
             region is down-scaled by an integer step to fit the canvas.
         """
+        measurement = self._measurement
+        if (
+            measurement is not None
+            and not measurement.done
+            and measurement.process.job.recording is not None
+        ):
+            with self._publish_lock:
+                if not measurement.frames.closed:
+                    self._show_published(measurement.frames)
         frame = self._latest
         if frame is None or frame.image is None or (since is not None and frame.index == since):
             return None
