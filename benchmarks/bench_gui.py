@@ -5,9 +5,10 @@ extra, Playwright and Debian's ``/usr/bin/chromium``).
 
 1. Measurement rate: the same source and settings measured (a) by a bare
    :class:`rtcorr.app.session.Session`, as ``rtcorr measure`` does, and (b) through the
-   web app: its acquisition thread, the feed, the session, the uvicorn server in the same
-   process and a real page open in headless Chromium, which draws the live view and the
-   live plots all along. The source is 640 × 480 px frames of the simulated specimen
+   web app: its measuring process (which reads the recording itself, as ``measure``
+   does, and hands the live view a frame when asked), the uvicorn server in this process
+   and a real page open in headless Chromium, which draws the live view and the live
+   plots all along. The source is 640 × 480 px frames of the simulated specimen
    held in memory (a camera that costs nothing), one extensometer and one point (3
    subsets), N = 64, κ = 100, written to ``results.csv`` as always. The machine is shared
    and its speed drifts by tens of % within minutes, so each app run is compared with the

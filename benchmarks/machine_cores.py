@@ -7,7 +7,7 @@ rounds. On independent cores the loop beside busy ones runs as fast as alone. Wh
 slower, any work on the other cores (a browser drawing the live page, a second
 measurement) slows a measurement by about that much times the cores' load: virtual CPUs
 that share a physical core (SMT siblings) or a power budget do that. On the 2-core
-development machine it was 27-42 % slower.
+development machine it was 48-52 % slower (medians of two runs; single loops 25-88 %).
 """
 
 from __future__ import annotations
