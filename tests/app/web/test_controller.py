@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from rtcorr import read_results
+from rtcorr.app.web import feed
 from rtcorr.app.web.controller import (
     PREVIEW_HEADER,
     ConflictError,
@@ -23,7 +24,13 @@ from rtcorr.app.web.controller import (
     NotFoundError,
     View,
 )
-from rtcorr.app.web.feed import Feed, FrameRing, SourceClosedByServerError, facts_of
+from rtcorr.app.web.feed import (
+    Feed,
+    FrameRing,
+    SourceClosedByServerError,
+    facts_of,
+    ring_slots,
+)
 from rtcorr.io.config import load_config
 from rtcorr.io.sources import Frame, FrameSequence, FrameSource, open_source
 
@@ -371,6 +378,22 @@ def test_the_ring_counts_what_it_drops_and_gives_frames_in_order() -> None:
     assert ring.closed
     assert ring.finished
     assert ring.depth == 0
+
+
+def test_a_ring_fits_its_memory_budget(monkeypatch: pytest.MonkeyPatch) -> None:
+    class _Free:
+        f_frsize = 4096
+
+        def __init__(self, free: int) -> None:
+            self.f_bavail = free // 4096
+
+    monkeypatch.setattr(feed.os, "statvfs", lambda _: _Free(2**40))
+    assert ring_slots((480, 640), np.uint8) == 64
+    assert ring_slots((3000, 4000), np.uint16) == 5  # 128 MiB of 24 MB frames
+    assert ring_slots((30000, 40000), np.uint16) == 2
+    # A container's 64 MB /dev/shm, 10 MB of it left: the ring takes at most half.
+    monkeypatch.setattr(feed.os, "statvfs", lambda _: _Free(10 * 2**20))
+    assert ring_slots((480, 640), np.uint8) == 5 * 2**20 // (480 * 640) == 17
 
 
 def test_the_ring_passes_unreadable_frames_and_temperatures() -> None:

@@ -28,6 +28,7 @@ from __future__ import annotations
 import contextlib
 import math
 import multiprocessing
+import os
 import time
 from collections.abc import Iterator
 from multiprocessing import shared_memory
@@ -38,10 +39,18 @@ import numpy as np
 
 from rtcorr.io.sources import Frame, FrameSource
 
-__all__ = ["Feed", "FrameRing", "Replay", "SourceClosedByServerError", "facts_of", "ring_slots"]
+__all__ = [
+    "Feed",
+    "FrameRing",
+    "Replay",
+    "SourceClosedByServerError",
+    "facts_of",
+    "ring_slots",
+    "shared_budget",
+]
 
 #: Shared memory the frame slots may take, bytes.
-RING_BYTES = 64 * 2**20
+RING_BYTES = 128 * 2**20
 #: Seconds a reader or a blocked writer waits before it looks again at the ring's state.
 POLL = 0.05
 
@@ -55,8 +64,23 @@ _UNREADABLE, _READABLE, _OTHER_SIZE = 0.0, 1.0, 2.0
 _ALIGN = 64
 
 
+def shared_budget(most: int) -> int:
+    """Return the bytes a ring may take: `most`, or half the shared memory left if less.
+
+    A container's ``/dev/shm`` is often 64 MB; writing past its end would kill the
+    process (SIGBUS), not raise.
+    """
+    try:
+        status = os.statvfs("/dev/shm")
+    except OSError:  # no /dev/shm (macOS): the system's limits apply
+        return most
+    return max(min(most, status.f_bavail * status.f_frsize // 2), 2**20)
+
+
 def ring_slots(shape: tuple[int, int], dtype: Any, *, most: int = 64) -> int:
     """Return how many frames of `shape` and `dtype` a ring holds within `RING_BYTES`.
+
+    Less when the shared memory left is short (`shared_budget`).
 
     Parameters
     ----------
@@ -73,7 +97,7 @@ def ring_slots(shape: tuple[int, int], dtype: Any, *, most: int = 64) -> int:
         Between 2 and `most`.
     """
     frame_bytes = max(shape[0] * shape[1] * np.dtype(dtype).itemsize, 1)
-    return max(2, min(most, RING_BYTES // frame_bytes))
+    return max(2, min(most, shared_budget(RING_BYTES) // frame_bytes))
 
 
 class SourceClosedByServerError(ConnectionError):
@@ -97,9 +121,11 @@ class FrameRing:
     Notes
     -----
     The web server's acquisition thread writes (`offer`, `finish`); the measuring
-    process reads (`frames`). The ring goes to that process as an argument of its
-    `multiprocessing.Process`: its semaphores can be shared only that way. The writer
-    owns the shared memory: `close` there frees it.
+    process reads (`frames`). For a recording that the process reads itself, slot 0
+    carries the other way the frame the live view asks for (`publish`, `published`).
+    The ring goes to that process as an argument of its `multiprocessing.Process`: its
+    semaphores can be shared only that way. Each side closes its mapping (`close`); the
+    server's side made the memory and frees it (`unlink`) once the process has ended.
     """
 
     def __init__(
@@ -292,7 +318,8 @@ class FrameRing:
         """Return a copy of the frame last published, if a new one came; ask for the next.
 
         The copy is taken only between the process's answer and the next request, so
-        that it never reads a slot being written.
+        that it never reads a slot being written (on a CPU that may reorder stores, ARM,
+        a frame may rarely come part old, part new: the live view's glitch only).
         """
         control = self._control
         if control is None or control[_WANTED]:
@@ -384,6 +411,8 @@ class Feed(FrameSource):
     status : Connection, optional
         Where the web server sends the camera's status each time it polls it (the session
         samples the chip temperature from it); its end also says that the server is gone.
+    camera : dict, optional
+        The camera's status when the measurement started.
     """
 
     format_name = "feed"

@@ -46,7 +46,7 @@ from typing import Any
 import numpy as np
 
 from rtcorr.app.session import Limits, Session, SessionSummary
-from rtcorr.app.web.feed import Feed, FrameRing, Replay
+from rtcorr.app.web.feed import Feed, FrameRing, Replay, shared_budget
 from rtcorr.core.tracking import Sample
 from rtcorr.io.config import MeasurementConfig
 from rtcorr.io.sources import FrameSource, open_source
@@ -118,15 +118,19 @@ class SampleRing:
     unit : {"px", "mm"}
         The samples' length unit.
     rows : int
-        Samples kept (fewer when `SAMPLE_BYTES` would not hold them).
+        Samples kept (fewer when `SAMPLE_BYTES`, or half the shared memory left, would
+        not hold them).
 
     Notes
     -----
     A row is ``frame, time, u…, v…, quality…, x…, y…, dx…, dy…, extension…, strain…``.
     The writer fills the row, then publishes the count; a reader copies rows and then
     looks again at the count, keeping only rows the writer cannot have overwritten
-    meanwhile. The ring goes to the measuring process as a `multiprocessing.Process`
-    argument; the process that made it frees it with `close`.
+    meanwhile. No lock is taken, so the measurement never waits for a reader; on a CPU
+    that may reorder stores (ARM), a reader may rarely get a row before all its values,
+    a glitch of the live plot only: the results are written by the session itself. The
+    ring goes to the measuring process as a `multiprocessing.Process` argument; the
+    process that made it frees it with `close`.
     """
 
     def __init__(
@@ -140,7 +144,8 @@ class SampleRing:
         self.extensometers = tuple(extensometers)
         self.unit = unit
         width = self._width()
-        self.rows = max(1, min(int(rows), (SAMPLE_BYTES // 8 - _CONTROL) // width))
+        budget = shared_budget(SAMPLE_BYTES)
+        self.rows = max(1, min(int(rows), (budget // 8 - _CONTROL) // width))
         self._memory = shared_memory.SharedMemory(
             create=True, size=8 * (_CONTROL + self.rows * width)
         )
