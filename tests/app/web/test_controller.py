@@ -416,6 +416,27 @@ def test_the_ring_passes_unreadable_frames_and_temperatures() -> None:
         ring.unlink()
 
 
+def test_a_feed_reads_the_status_sent_though_the_session_never_asks(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setattr(Feed, "DRAIN_INTERVAL", 0.0)
+    ring = FrameRing((240, 320), np.uint8, 4)
+    reader, writer = multiprocessing.Pipe(duplex=False)
+    try:
+        feed = Feed(ring, facts_of(open_source(STREAM)), reader)
+        for k in range(3):
+            ring.offer(Frame(k, k / 10, np.zeros((240, 320), np.uint8)))
+            writer.send({"temperature_c": 30.0 + k})
+        ring.finish()
+        assert len(list(feed)) == 3
+        assert not reader.poll()  # drained: the server's sends never block
+        assert feed._camera == {"temperature_c": 32.0}
+    finally:
+        writer.close()
+        ring.close()
+        ring.unlink()
+
+
 def test_a_feed_whose_server_is_gone_raises() -> None:
     ring = FrameRing((240, 320), np.uint8, 2)
     reader, writer = multiprocessing.Pipe(duplex=False)

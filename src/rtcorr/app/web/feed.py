@@ -416,6 +416,8 @@ class Feed(FrameSource):
     """
 
     format_name = "feed"
+    #: Seconds between two reads of what the server sent (the camera's status).
+    DRAIN_INTERVAL = 1.0
 
     def __init__(
         self,
@@ -479,10 +481,17 @@ class Feed(FrameSource):
 
     def __iter__(self) -> Iterator[Frame]:
         """Yield the ring's frames until the web server finishes it."""
+        drained = time.monotonic()
         for frame, acquired in self._ring.frames(self._alive):
             if self.closed:
                 return
             self.acquired_at = acquired
+            now = time.monotonic()
+            if now - drained >= self.DRAIN_INTERVAL:
+                # The server sends the camera's status once a second whether or not the
+                # session asks for it: a pipe never read would fill and block the server.
+                drained = now
+                self._receive()
             yield frame
 
 
@@ -527,7 +536,7 @@ class Replay(Feed):
                 return
             now = time.monotonic()
             self.acquired_at = now
-            if now - checked > 1.0:  # an orphan stops within a second
+            if now - checked >= self.DRAIN_INTERVAL:  # an orphan stops within a second
                 checked = now
                 if not self._alive():
                     raise SourceClosedByServerError(

@@ -312,9 +312,10 @@ class MeasuringProcess:
     The rings must outlive the process: the frame ring is freed here when it ends
     (`FrameRing.unlink`), the sample ring by its maker, who reads it after the end.
 
-    `start` starts the process; a thread waits for its end and then calls `on_end`
-    with ``(summary, error)``. The process ends by itself when the ring is finished and
-    drained; `terminate` ends it at once (the recorder's rows so far stay on disk).
+    `start` starts the process; a thread waits for its end, sets `summary` or `error`
+    and calls `on_end` with this object. The process ends by itself at the end of a
+    recording, or when the ring is finished (and, for a stream, drained); `terminate`
+    ends it at once (the recorder's rows so far stay on disk).
     """
 
     def __init__(self, job: Job, frames: FrameRing, samples: SampleRing) -> None:
