@@ -91,14 +91,19 @@ def bare(images: list[np.ndarray], out: Path) -> float:
     return session.run().rate
 
 
+def run_to_end(controller: Controller) -> dict[str, Any]:
+    """Wait for the measurement under way to end; return its status."""
+    while controller.measuring:
+        time.sleep(0.05)
+    return controller.measurement_status()
+
+
 def without_page(images: list[np.ndarray], out: Path) -> float:
     controller = Controller(MemorySequence(images, FRAMES, 100.0), out=out)
     with controller, LiveServer(controller, port=0):
         controller.load_config(CONFIG)
         controller.start_measurement()
-        while controller.measuring:
-            time.sleep(0.05)
-        status = controller.measurement_status()
+        status = run_to_end(controller)
         return status["frames"] / status["elapsed_s"]
 
 
@@ -200,9 +205,7 @@ def with_user_page(
         browser = UserBrowser(playwright, server.url, view_rate)
         try:
             controller.start_measurement()
-            while controller.measuring:
-                time.sleep(0.05)
-            status = controller.measurement_status()
+            status = run_to_end(controller)
             browser.check_drawn()
         finally:
             browser.close()
@@ -272,9 +275,7 @@ def with_page(images: list[np.ndarray], out: Path, playwright, view_rate: str = 
             page = open_page(browser, server.url, view_rate)
             page.click("[data-testid=start]")
             page.wait_for_function("document.body.dataset.plotted === 'true'", timeout=30_000)
-            while controller.measuring:
-                time.sleep(0.05)
-            status = controller.measurement_status()
+            status = run_to_end(controller)
             plotted = page.evaluate(
                 "document.getElementById('plots').data.find((d) => d.name === 'p1 u').x.length"
             )

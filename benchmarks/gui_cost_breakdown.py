@@ -39,7 +39,17 @@ from typing import Any
 import psutil
 
 import bench_gui
-from bench_gui import ARGS, CHROMIUM, CONFIG, UserBrowser, _cpu, _images, bare, open_page
+from bench_gui import (
+    ARGS,
+    CHROMIUM,
+    CONFIG,
+    UserBrowser,
+    _cpu,
+    _images,
+    bare,
+    open_page,
+    run_to_end,
+)
 from bench_measure import MemorySequence
 from rtcorr.app.web.controller import Controller
 from rtcorr.app.web.server import LiveServer
@@ -108,9 +118,7 @@ def run(case: str, frames: int, images: list[Any], out: Path, playwright: Any) -
         pid = controller.start_measurement()["pid"]
         if name == "pinned":
             os.sched_setaffinity(pid, {0})
-        while controller.measuring:
-            time.sleep(0.05)
-        status = controller.measurement_status()
+        status = run_to_end(controller)
         seconds = status["elapsed_s"]
         result = (
             status["frames"] / seconds,

@@ -34,7 +34,7 @@ from rtcorr.io.config import MeasurementConfig
 from rtcorr.io.recorders import ResultsRecorder
 from rtcorr.io.sources import Frame, FrameSource, realtime
 
-__all__ = ["Limits", "Session", "SessionSummary"]
+__all__ = ["Limits", "Session", "SessionSummary", "finite_or_nan"]
 
 log = logging.getLogger("rtcorr.session")
 
@@ -334,13 +334,13 @@ class _Thermometer:
         return thermometer
 
     def read(self, frame: Frame) -> float:
-        value = _finite(frame.metadata.get("temperature_c"))
+        value = finite_or_nan(frame.metadata.get("temperature_c"))
         if math.isnan(value):
             now = time.monotonic()
             if now - self.sampled >= self.INTERVAL:
                 self.sampled = now
                 try:
-                    self.value = _finite(self.source.status().get("temperature_c"))
+                    self.value = finite_or_nan(self.source.status().get("temperature_c"))
                 except Exception:  # a reconnecting camera: no reading this time
                     self.value = math.nan
             value = self.value
@@ -360,7 +360,8 @@ class _Thermometer:
         }
 
 
-def _finite(value: Any) -> float:
+def finite_or_nan(value: Any) -> float:
+    """Return `value` as a finite float, or NaN (a reading missing, not a number, infinite)."""
     try:
         number = float(value)
     except (TypeError, ValueError):

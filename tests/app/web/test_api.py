@@ -316,8 +316,9 @@ def test_the_page_chooses_a_slower_live_view(client, controller: Controller) -> 
 def test_a_slower_live_view_ticks_slower_and_keeps_the_status_rate(
     client, controller: Controller
 ) -> None:
-    # The server's loop ticks as slowly as the live view allows (each tick costs the
-    # measuring thread), but the status still comes about STATUS_RATE times a second.
+    # The server's loop ticks as slowly as the live view allows (each tick costs CPU that
+    # a small machine's measurement shares), but the status still comes about
+    # STATUS_RATE times a second.
     from rtcorr.app.web.server import STATUS_RATE
 
     ticks = []

@@ -430,7 +430,7 @@ def test_a_feed_reads_the_status_sent_though_the_session_never_asks(
         ring.finish()
         assert len(list(feed)) == 3
         assert not reader.poll()  # drained: the server's sends never block
-        assert feed._camera == {"temperature_c": 32.0}
+        assert feed.status() == {"temperature_c": 32.0}
     finally:
         writer.close()
         ring.close()

@@ -53,7 +53,7 @@ from typing import Any
 
 import numpy as np
 
-from rtcorr.app.session import Limits
+from rtcorr.app.session import Limits, SessionSummary
 from rtcorr.app.web.feed import FrameRing, facts_of, ring_slots
 from rtcorr.app.web.measuring import Job, MeasuringProcess, SampleRing, context, warm_up
 from rtcorr.core.errors import DegenerateSubsetWarning, InvalidInputError, RtcorrError
@@ -236,7 +236,12 @@ class _Measurement:
     done: bool = False
 
     @property
-    def summary(self) -> Any:
+    def reads_itself(self) -> bool:
+        """True when the measuring process reads the recording (not the ring)."""
+        return self.process.job.recording is not None
+
+    @property
+    def summary(self) -> SessionSummary | None:
         return self.process.summary
 
     @property
@@ -481,7 +486,7 @@ class Controller:
             if measurement is None:
                 continue
             ring = measurement.frames
-            if measurement.process.job.recording is not None:
+            if measurement.reads_itself:
                 self._count_read(ring)
             else:
                 for frame in source:
@@ -498,8 +503,9 @@ class Controller:
         read = 0
         while not self._stop.is_set():
             last = ring.finished
-            self._frames_seen += ring.read - read
-            read = ring.read
+            now = ring.read
+            self._frames_seen += now - read
+            read = now
             if last:
                 return
             self._stop.wait(STATUS_INTERVAL / 4)
@@ -1162,7 +1168,7 @@ class Controller:
             self._changed()
             return self.measurement_status()
 
-    def _recording_for_process(self) -> str | FrameSource | None:
+    def _recording_for_process(self) -> str | bytes | None:
         # The measuring process opens the recording again from its text, or unpickles
         # it; one that cannot go is read here into the ring: an open file object, or
         # one whose class the process cannot import (a script's own, which lives in its
@@ -1178,11 +1184,10 @@ class Controller:
             log.info("%s: its class cannot be imported again; read here", module)
             return None
         try:
-            pickle.dumps(self._source)
+            return pickle.dumps(self._source)
         except Exception:  # any object: what pickle raises varies
             log.info("%s cannot be pickled: read here", self._source.description)
             return None
-        return self._source
 
     def _ended_measurement(self, measurement: _Measurement) -> None:
         # On the thread that watched the measuring process.
@@ -1309,7 +1314,7 @@ class Controller:
             number = self._measurement_number
             measurement = self._measurement
             ring = None if measurement is None else measurement.samples
-            count, rows = (0, None) if ring is None else ring.since(since, most)
+            count, rows = (0, np.empty((0, 0))) if ring is None else ring.since(since, most)
         batch: dict[str, Any] = {
             "number": number,
             "count": count,
@@ -1320,7 +1325,7 @@ class Controller:
             "positions": {},
             "unit": None,
         }
-        if ring is None or rows is None or not len(rows):
+        if ring is None or not len(rows):
             return batch
         columns = ring.columns(rows)
         batch["t"] = _nums(columns["time"] - ring.first_time)
@@ -1493,11 +1498,7 @@ class Controller:
             region is down-scaled by an integer step to fit the canvas.
         """
         measurement = self._measurement
-        if (
-            measurement is not None
-            and not measurement.done
-            and measurement.process.job.recording is not None
-        ):
+        if measurement is not None and not measurement.done and measurement.reads_itself:
             with self._publish_lock:
                 if not measurement.frames.closed:
                     self._show_published(measurement.frames)

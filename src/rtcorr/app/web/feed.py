@@ -14,9 +14,9 @@ A recording (a file) is read by the measuring process itself, through a `Replay`
 its first frame to its end, as ``rtcorr measure`` reads it: no frame goes through the
 ring and none is dropped. The ring's one slot then carries the other way the frame the
 live view shows, copied only when the server asks for one (`publish`, `published`). A
-recording that cannot be opened again there (an object made in memory that cannot be
-pickled) is read by the acquisition thread into the ring instead, waiting for free
-slots.
+recording the process cannot rebuild (an object that cannot be pickled, or whose class
+it cannot import) is read by the acquisition thread into the ring instead, waiting for
+free slots.
 
 The measuring process reads each frame in place, without a copy: a slot is given back
 when the session asks for the next frame, by which time it is done with the last one
@@ -37,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from rtcorr.app.session import finite_or_nan
 from rtcorr.io.sources import Frame, FrameSource
 
 __all__ = [
@@ -44,6 +45,7 @@ __all__ = [
     "FrameRing",
     "Replay",
     "SourceClosedByServerError",
+    "detach",
     "facts_of",
     "ring_slots",
     "shared_budget",
@@ -61,7 +63,13 @@ _CONTROL = 16
 _INDEX, _TIME, _ACQUIRED, _TEMPERATURE, _STATE = range(5)
 _FACTS = 5
 _UNREADABLE, _READABLE, _OTHER_SIZE = 0.0, 1.0, 2.0
+# Why a slot holds no image, by its state.
+_ERRORS = {
+    _UNREADABLE: "it could not be read (the server's log says why)",
+    _OTHER_SIZE: "its size differs from the source's",
+}
 _ALIGN = 64
+_SERVER_GONE = "the rtcorr gui server ended while measuring; the results so far are kept"
 
 
 def shared_budget(most: int) -> int:
@@ -103,6 +111,15 @@ def ring_slots(shape: tuple[int, int], dtype: Any, *, most: int = 64) -> int:
 class SourceClosedByServerError(ConnectionError):
     """The web server's process ended while its measurement was reading frames."""
 
+    def __init__(self, message: str = _SERVER_GONE) -> None:
+        super().__init__(message)
+
+
+def detach(memory: shared_memory.SharedMemory) -> None:
+    """Close this process's mapping of shared memory (the memory itself stays)."""
+    with contextlib.suppress(BufferError):  # an array still views it: it goes with that
+        memory.close()
+
 
 class FrameRing:
     """A bounded buffer of frames in shared memory: one writer, one reader process.
@@ -142,7 +159,7 @@ class FrameRing:
         self.slots = int(slots)
         if self.slots < 1:
             raise ValueError(f"a ring needs at least one slot, got {slots}")
-        self._memory = shared_memory.SharedMemory(create=True, size=self._size())
+        self._memory = shared_memory.SharedMemory(create=True, size=self._layout()[2])
         self._owner = True
         self._free = context.Semaphore(self.slots)
         self._filled = context.Semaphore(0)
@@ -159,9 +176,6 @@ class FrameRing:
         images = -(-(facts + self.slots * _FACTS * 8) // _ALIGN) * _ALIGN
         end = images + self.slots * self.shape[0] * self.shape[1] * self.dtype.itemsize
         return facts, images, end
-
-    def _size(self) -> int:
-        return self._layout()[2]
 
     def _map(self) -> None:
         facts, images, _ = self._layout()
@@ -252,7 +266,7 @@ class FrameRing:
         facts[_INDEX] = frame.index
         facts[_TIME] = frame.time
         facts[_ACQUIRED] = time.monotonic()
-        facts[_TEMPERATURE] = _number(temperature)
+        facts[_TEMPERATURE] = finite_or_nan(temperature)
         facts[_STATE] = state
         self.offered += 1
         self._control[_HEAD] = self.offered
@@ -280,8 +294,7 @@ class FrameRing:
         if self._control is None:
             return
         self._control = self._facts = self._images = None  # type: ignore[assignment]
-        with contextlib.suppress(BufferError):  # a frame still views it: it goes with that
-            self._memory.close()
+        detach(self._memory)
 
     def unlink(self) -> None:
         """Free the shared memory once both sides have closed it (its maker, idempotent).
@@ -365,10 +378,7 @@ class FrameRing:
                     if self.finished and self._control[_HEAD] <= tail:
                         return
                     if alive is not None and not alive():
-                        raise SourceClosedByServerError(
-                            "the rtcorr gui server ended while measuring; the results so far "
-                            "are kept"
-                        )
+                        raise SourceClosedByServerError
                     continue
                 slot = tail % self.slots
                 facts = self._facts[slot]
@@ -380,13 +390,7 @@ class FrameRing:
                     time=float(facts[_TIME]),
                     image=self._images[slot] if state == _READABLE else None,
                     metadata=metadata,
-                    error=None
-                    if state == _READABLE
-                    else (
-                        "it could not be read (the server's log says why)"
-                        if state == _UNREADABLE
-                        else "its size differs from the source's"
-                    ),
+                    error=_ERRORS.get(state),
                 )
                 acquired = float(facts[_ACQUIRED])
                 tail += 1
@@ -524,7 +528,7 @@ class Replay(Feed):
 
     @property
     def dropped_frames(self) -> int:
-        """None: a recording waits for its measurement."""
+        """Zero: a recording waits for its measurement."""
         return 0
 
     def __iter__(self) -> Iterator[Frame]:
@@ -539,9 +543,7 @@ class Replay(Feed):
             if now - checked >= self.DRAIN_INTERVAL:  # an orphan stops within a second
                 checked = now
                 if not self._alive():
-                    raise SourceClosedByServerError(
-                        "the rtcorr gui server ended while measuring; the results so far are kept"
-                    )
+                    raise SourceClosedByServerError
             ring.publish(frame)
             yield frame
 
@@ -560,11 +562,3 @@ def facts_of(source: FrameSource) -> dict[str, Any]:
         "description": source.description,
         "metadata": source.metadata,
     }
-
-
-def _number(value: Any) -> float:
-    try:
-        number = float(value)
-    except (TypeError, ValueError):
-        return math.nan
-    return number if math.isfinite(number) else math.nan

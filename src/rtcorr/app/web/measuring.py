@@ -34,6 +34,7 @@ import logging
 import math
 import multiprocessing
 import multiprocessing.spawn
+import pickle
 import threading
 import time
 from collections.abc import Sequence
@@ -46,7 +47,7 @@ from typing import Any
 import numpy as np
 
 from rtcorr.app.session import Limits, Session, SessionSummary
-from rtcorr.app.web.feed import Feed, FrameRing, Replay, shared_budget
+from rtcorr.app.web.feed import Feed, FrameRing, Replay, detach, shared_budget
 from rtcorr.core.tracking import Sample
 from rtcorr.io.config import MeasurementConfig
 from rtcorr.io.sources import FrameSource, open_source
@@ -187,8 +188,7 @@ class SampleRing:
         if self._control is None:
             return
         self._control = self._table = None  # type: ignore[assignment]
-        with contextlib.suppress(BufferError):  # a reader's copy in flight views it
-            self._memory.close()
+        detach(self._memory)
         if self._owner:
             self._memory.unlink()
 
@@ -283,7 +283,8 @@ class Job:
     """What the measuring process is given: everything a `Session` needs, picklable.
 
     ``recording`` is the recording the process reads itself: the text it is opened from,
-    or a picklable source; None for frames that come through the ring.
+    or the source pickled (pickled once, by the server, which so learns that it can go);
+    None for frames that come through the ring.
     """
 
     config: MeasurementConfig
@@ -292,7 +293,7 @@ class Job:
     save_frames: bool
     facts: dict[str, Any]
     camera: dict[str, Any]
-    recording: str | FrameSource | None = None
+    recording: str | bytes | None = None
 
 
 class MeasuringProcess:
@@ -403,9 +404,10 @@ def _run(
         feed = Feed(frames, job.facts, status, camera=job.camera)
     else:
         recording = job.recording
-        if isinstance(recording, str):
-            recording = open_source(recording)
-        feed = Replay(recording, frames, status)
+        source: FrameSource = (
+            open_source(recording) if isinstance(recording, str) else pickle.loads(recording)
+        )
+        feed = Replay(source, frames, status)
 
     def on_sample(sample: Sample) -> None:
         samples.append(sample, feed.acquired_at)
