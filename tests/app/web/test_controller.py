@@ -336,6 +336,22 @@ def test_a_recording_is_measured_from_its_first_frame(tmp_path: Path, given: str
         assert len(controller.measurements()) == 2
 
 
+def test_a_recording_the_process_cannot_open_is_told_by_its_error(tmp_path: Path) -> None:
+    tifffile = pytest.importorskip("tifffile")
+    stack = tmp_path / "stack.tif"
+    source = open_source(RECORDING)
+    tifffile.imwrite(stack, np.stack([source.get_frame(k).image for k in range(5)]))
+    with Controller(str(stack), out=tmp_path / "out") as controller:
+        controller.wait_for_frame()
+        controller.add_point(160, 120)
+        stack.unlink()  # the measuring process opens it again: gone by then
+        controller.start_measurement()
+        _wait(lambda: not controller.measuring)
+        error = controller.measurement_status()["error"]
+    assert "ended unexpectedly" not in error
+    assert "stack.tif" in error
+
+
 def test_the_live_view_shows_a_recording_as_its_process_reads_it(tmp_path: Path) -> None:
     slow = RECORDING.replace("frames=30", "frames=100000")
     with Controller(slow, out=tmp_path) as controller:

@@ -399,28 +399,21 @@ def _run(
 ) -> None:
     """Run the session in the measuring process; send back its summary or its error."""
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    feed: Feed
-    if job.recording is None:
-        feed = Feed(frames, job.facts, status, camera=job.camera)
-    else:
-        recording = job.recording
-        source: FrameSource = (
-            open_source(recording) if isinstance(recording, str) else pickle.loads(recording)
-        )
-        feed = Replay(source, frames, status)
-
-    def on_sample(sample: Sample) -> None:
-        samples.append(sample, feed.acquired_at)
-
-    session = Session(
-        feed,
-        job.config,
-        job.folder,
-        limits=job.limits,
-        save_frames=job.save_frames,
-        listeners=[on_sample],
-    )
     try:
+        # Inside: a recording that cannot be opened here is told as such, not as a crash.
+        feed = _feed(job, frames, status)
+
+        def on_sample(sample: Sample) -> None:
+            samples.append(sample, feed.acquired_at)
+
+        session = Session(
+            feed,
+            job.config,
+            job.folder,
+            limits=job.limits,
+            save_frames=job.save_frames,
+            listeners=[on_sample],
+        )
         summary = session.run()
     except BaseException as error:  # told to the web server, which shows it
         log.exception("the measurement failed")
@@ -430,3 +423,14 @@ def _run(
     finally:
         # The shared memory is left to the web server, which made it; this process ends.
         result.close()
+
+
+def _feed(job: Job, frames: FrameRing, status: Connection) -> Feed:
+    """Return the session's source: the ring's frames, or the recording opened here."""
+    recording = job.recording
+    if recording is None:
+        return Feed(frames, job.facts, status, camera=job.camera)
+    source: FrameSource = (
+        open_source(recording) if isinstance(recording, str) else pickle.loads(recording)
+    )
+    return Replay(source, frames, status)
