@@ -37,6 +37,12 @@ def test_run_stretch_prints_table_and_writes_files(pattern, tmp_path) -> None:
     text = out.getvalue()
     assert "interpolation: quintic B-spline" in text
     assert "grey levels" in text
+    # Every row of the table is as wide as the header, the zero-strain rows' NaN included.
+    table_lines = [line for line in text.splitlines() if line.split()[0] in ("N", "16", "32")]
+    header, *body = table_lines
+    assert len(body) == 2 * 5
+    assert {len(line) for line in body} == {len(header)}
+    assert body[0].split()[-2] == "nan"
     rows = _read(table)
     assert len(rows) == 2 * 5
     assert tuple(rows[0]) == StretchReport.COLUMNS

@@ -43,7 +43,10 @@ def write_rows(
 
 
 def _number(value: float, spec: str) -> str:
-    return "nan" if isinstance(value, float) and math.isnan(value) else format(value, spec)
+    # NaN right-aligned in the column's width (the digits of the spec before its precision).
+    if isinstance(value, float) and math.isnan(value):
+        return format("nan", ">" + spec.lstrip("<>^=+- ").split(".")[0])
+    return format(value, spec)
 
 
 def interpolation_statement(report: StretchReport) -> str:
