@@ -42,6 +42,29 @@ def test_camera_that_is_not_there() -> None:
         open_source("camera:opencv:7")
 
 
+def test_camera_0_that_is_not_there_is_not_told_to_try_itself(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    cv2 = pytest.importorskip("cv2")
+
+    class Closed:
+        def __init__(self, *args: object) -> None:
+            pass
+
+        def isOpened(self) -> bool:
+            return False
+
+        def release(self) -> None:
+            pass
+
+    monkeypatch.setattr(cv2, "VideoCapture", Closed)
+    with pytest.raises(SourceOpenError, match="could not open camera 0 ") as raised:
+        open_source("camera:opencv:0")
+    message = str(raised.value)
+    assert "try camera:opencv:0" not in message
+    assert "rtcorr cameras --driver opencv" in message
+
+
 def test_missing_url_and_bad_options(tmp_path: Path) -> None:
     with pytest.raises(SourceOpenError, match="check the URL or path"):
         OpenCVCamera(f"camera:opencv:{tmp_path / 'none.avi'}")

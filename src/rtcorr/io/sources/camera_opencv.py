@@ -132,12 +132,15 @@ class OpenCVCamera(FrameSource):
         if not opened:
             self._capture.release()
             what = f"camera {target}" if isinstance(target, int) else f"{target!r} (a URL or file)"
-            hint = (
-                "is it connected and not used by another program? Camera indices start at 0: "
-                "try camera:opencv:0"
-                if isinstance(target, int)
-                else "check the URL or path"
-            )
+            if not isinstance(target, int):
+                hint = "check the URL or path"
+            else:
+                hint = "is it connected and not used by another program? "
+                if target > 0:
+                    hint += "Camera indices start at 0: try camera:opencv:0, or see "
+                else:
+                    hint += "See "
+                hint += "`rtcorr cameras --driver opencv` for the cameras OpenCV can open"
             raise SourceOpenError(
                 f"opencv: cv2.VideoCapture could not open {what} from {text!r}; {hint}"
             )
