@@ -12,6 +12,13 @@ from hypothesis import strategies as st
 
 from rtcorr import Extensometer, InvalidInputError, Point
 from rtcorr.io.config import (
+    MAX_PER_MM,
+    MAX_POINTS,
+    MAX_SUBSET,
+    MAX_UPSAMPLE,
+    MIN_PER_MM,
+    NAME_PATTERN,
+    CameraSettings,
     ConfigError,
     MeasurementConfig,
     load_config,
@@ -287,11 +294,7 @@ def test_merge_validates_the_whole(tmp_path: Path) -> None:
 
 # -- round trip: as_dict → TOML → load_config -------------------------------------------
 
-_NAME = st.text(
-    st.characters(exclude_categories=("Cs",), exclude_characters=",=\n\r\t "),
-    min_size=1,
-    max_size=6,
-)
+_NAME = st.from_regex(NAME_PATTERN, fullmatch=True)
 _COORD = st.floats(allow_nan=False, allow_infinity=False)
 
 
@@ -306,10 +309,10 @@ def configs(draw: st.DrawFn) -> MeasurementConfig:
             a, b = draw(st.lists(st.sampled_from(names), min_size=2, max_size=2, unique=True))
             extensometers.append(Extensometer(gauge, a, b))
     return MeasurementConfig(
-        subset=draw(st.integers(8, 4096)),
-        upsample=draw(st.integers(1, 10_000)),
+        subset=draw(st.integers(8, MAX_SUBSET)),
+        upsample=draw(st.integers(1, MAX_UPSAMPLE)),
         mode=draw(st.sampled_from(["small", "large"])),
-        px_per_mm=draw(st.none() | st.floats(min_value=0, exclude_min=True, allow_infinity=False)),
+        px_per_mm=draw(st.none() | st.floats(min_value=MIN_PER_MM, max_value=MAX_PER_MM)),
         reference_point=draw(st.none() | st.sampled_from(names)) if names else None,
         points=points,
         extensometers=tuple(extensometers),
@@ -329,12 +332,54 @@ def test_toml_round_trip(
     assert json.loads(json.dumps(config.as_dict())) == config.as_dict()
 
 
-def test_toml_escapes_awkward_names(tmp_path: Path) -> None:
-    names = ['q"uote', "back\\slash", "del\x7f", "ctl\x01", "émoji😀", "#hash", "[x]"]
+def test_toml_escapes_awkward_strings(tmp_path: Path) -> None:
+    # Gauge names follow NAME_PATTERN; a camera's strings may hold anything TOML escapes.
+    awkward = ['q"uote', "back\\slash", "del\x7f", "ctl\x01", "émoji😀", "#hash", "[x]"]
     config = MeasurementConfig(
-        points=tuple(Point(name, k, -k) for k, name in enumerate(names)),
-        extensometers=(Extensometer("e\\1", names[0], names[4]),),
-        reference_point=names[1],
+        points=(Point("p1", 1, -1), Point("p.2", 2, -2)),
+        extensometers=(Extensometer("e-1", "p1", "p.2"),),
+        reference_point="p1",
         px_per_mm=1e-5,
+        camera=CameraSettings(pixel_format=awkward[0], features={name: name for name in awkward}),
     )
     assert load_config(write(tmp_path, config.to_toml())) == config
+
+
+@pytest.mark.parametrize(
+    "name", ['q"uote', "back\\slash", "ctl\x01", "émoji😀", "p1\n", ".hidden", "x" * 65, ""]
+)
+def test_a_name_outside_the_rule_is_refused_everywhere(tmp_path: Path, name: str) -> None:
+    # The same rule as the web app's page and API: a file, inline options, the object.
+    text = f"[[points]]\nname = {json.dumps(name, ensure_ascii=False)}\nx = 1.0\ny = 2.0\n"
+    with pytest.raises(ConfigError, match=r"point name .*(is not valid|must be)"):
+        load_config(write(tmp_path, text))
+    with pytest.raises((ConfigError, InvalidInputError)):
+        merge(None, points=[Point(name, 1, 2)])
+
+
+def test_limits_far_beyond_a_real_set_up(tmp_path: Path) -> None:
+    points = "".join(
+        f"[[points]]\nname = 'p{k}'\nx = 1.0\ny = 2.0\n" for k in range(MAX_POINTS + 1)
+    )
+    with pytest.raises(ConfigError, match=f"at most {MAX_POINTS}"):
+        load_config(write(tmp_path, points))
+    for text, match in (
+        (f"upsample = {MAX_UPSAMPLE + 1}", "upsample must be an integer ≤"),
+        ("upsample = 1000000000000000000", "upsample must be an integer ≤"),
+        (f"subset = {MAX_SUBSET + 1}", "subset must be an integer ≤"),
+        ("px_per_mm = 5e-324", "px_per_mm must be from"),
+        ("px_per_mm = 1e300", "px_per_mm must be from"),
+    ):
+        with pytest.raises(ConfigError, match=match):
+            load_config(write(tmp_path, text))
+
+
+def test_deep_nesting_is_a_config_error_not_a_recursion_error(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="nested too deeply"):
+        load_config(write(tmp_path, "subset = " + "[" * 5000 + "]" * 5000))
+
+
+def test_a_huge_value_is_not_echoed(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError) as caught:
+        load_config(write(tmp_path, f"mode = '{'x' * 100_000}'"))
+    assert len(str(caught.value)) < 300

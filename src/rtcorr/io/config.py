@@ -44,6 +44,7 @@ from __future__ import annotations
 import difflib
 import math
 import os
+import re
 import tomllib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
@@ -55,10 +56,21 @@ from rtcorr.core.gauges import Extensometer, Point, Scale
 from rtcorr.core.tracking import Tracker
 
 __all__ = [
+    "MAX_EXTENSOMETERS",
+    "MAX_NAME",
+    "MAX_PER_MM",
+    "MAX_POINTS",
+    "MAX_SUBSET",
+    "MAX_UPSAMPLE",
+    "MIN_PER_MM",
+    "MIN_SUBSET",
+    "NAME_PATTERN",
     "CameraSettings",
     "ConfigError",
     "MeasurementConfig",
+    "check_gauge_name",
     "load_config",
+    "loads_config",
     "merge",
     "parse_extensometer",
     "parse_point",
@@ -66,7 +78,29 @@ __all__ = [
 
 Mode = Literal["small", "large"]
 MODES = ("small", "large")
+
+# The limits of a configuration, the same wherever it comes from: a TOML file, the command
+# line, the web app's API and page (whose request models take these very numbers). Each is
+# far beyond any real set-up; they keep a mistaken or hostile input from costing minutes.
+#: N, px: the least and the largest subset side.
 MIN_SUBSET = 8
+MAX_SUBSET = 2048
+#: κ at most: displacements on a 1/10,000 px grid, finer than any registration resolves.
+MAX_UPSAMPLE = 10_000
+#: px/mm: a scale outside these is a typing error (a 5e-324 would make every length inf).
+MIN_PER_MM = 1e-6
+MAX_PER_MM = 1e6
+#: Points and extensometers in one configuration at most.
+MAX_POINTS = 1000
+MAX_EXTENSOMETERS = 1000
+#: A point's or extensometer's name: 1 to 64 letters, digits, '_', '.' or '-', not starting
+#: with '.' or '-' (it prefixes the columns of results.csv). Matched as a whole: a trailing
+#: line break does not pass.
+MAX_NAME = 64
+NAME_PATTERN = r"^[A-Za-z0-9_][A-Za-z0-9_.\-]{0,63}$"
+_NAME_RE = re.compile(NAME_PATTERN[1:-1])
+#: Characters of a bad value that an error message shows (a huge input is not echoed).
+SHOWN = 40
 
 _TOP_KEYS = (
     "subset",
@@ -98,6 +132,35 @@ _CAMERA_KEYS = (
 
 class ConfigError(InvalidInputError):
     """A measurement configuration (file or inline options) is not valid."""
+
+
+def _shown(value: Any) -> str:
+    """Return ``repr(value)``, cut to `SHOWN` characters: what an error message echoes."""
+    text = repr(value)
+    return text if len(text) <= SHOWN else text[: SHOWN - 1] + "…"
+
+
+def check_gauge_name(name: Any, what: str) -> str:
+    """Return `name` if it is a valid point or extensometer name (`NAME_PATTERN`).
+
+    Raises
+    ------
+    ConfigError
+        For anything else, with the rule.
+    """
+    if not isinstance(name, str) or _NAME_RE.fullmatch(name) is None:
+        raise ConfigError(
+            f"{what} name {_shown(name)} is not valid: 1 to {MAX_NAME} letters, digits, '_', "
+            "'.' or '-', not starting with '.' or '-'"
+        )
+    return name
+
+
+def _listed(names: Iterable[str], most: int = 10) -> str:
+    """Return the first `most` names as a list's text, with how many more there are."""
+    names = list(names)
+    shown = repr(names[:most])
+    return shown if len(names) <= most else f"{shown[:-1]}, … {len(names) - most} more]"
 
 
 def _kind(value: Any) -> str:
@@ -190,11 +253,13 @@ class CameraSettings:
             if value is None:
                 continue
             if not _is_number(value) or not math.isfinite(value) or not value > 0:
-                raise ConfigError(f"{where}{key} must be a number > 0, got {value!r}")
+                raise ConfigError(f"{where}{key} must be a number > 0, got {_shown(value)}")
             object.__setattr__(self, key, float(value))
         if self.gain_db is not None:
             if not _is_number(self.gain_db) or not math.isfinite(self.gain_db):
-                raise ConfigError(f"{where}gain_db must be a number (dB), got {self.gain_db!r}")
+                raise ConfigError(
+                    f"{where}gain_db must be a number (dB), got {_shown(self.gain_db)}"
+                )
             object.__setattr__(self, "gain_db", float(self.gain_db))
         if self.roi is not None:
             roi = self.roi
@@ -207,22 +272,24 @@ class CameraSettings:
             ):
                 raise ConfigError(
                     f"{where}roi must be [x, y, width, height], integers in px with x, y ≥ 0 "
-                    f"and width, height ≥ 1, got {roi!r}"
+                    f"and width, height ≥ 1, got {_shown(roi)}"
                 )
             object.__setattr__(self, "roi", tuple(roi))
         if self.binning is not None and (
             not isinstance(self.binning, int) or isinstance(self.binning, bool) or self.binning < 1
         ):
-            raise ConfigError(f"{where}binning must be an integer ≥ 1, got {self.binning!r}")
+            raise ConfigError(f"{where}binning must be an integer ≥ 1, got {_shown(self.binning)}")
         for key in ("pixel_format", "cti"):
             value = getattr(self, key)
             if value is not None and (not isinstance(value, str) or not value):
-                raise ConfigError(f"{where}{key} must be a string, got {value!r} ({_kind(value)})")
+                raise ConfigError(
+                    f"{where}{key} must be a string, got {_shown(value)} ({_kind(value)})"
+                )
         for key in ("auto_exposure", "auto_gain", "stabilisation"):
             value = getattr(self, key)
             if not isinstance(value, bool):
                 raise ConfigError(
-                    f"{where}{key} must be true or false, got {value!r} ({_kind(value)})"
+                    f"{where}{key} must be true or false, got {_shown(value)} ({_kind(value)})"
                 )
         if not isinstance(self.features, Mapping):
             raise ConfigError(
@@ -233,7 +300,7 @@ class CameraSettings:
             if not isinstance(value, bool | int | float | str):
                 raise ConfigError(
                     f"{where}features.{name} must be a string, number or boolean, got "
-                    f"{value!r} ({_kind(value)})"
+                    f"{_shown(value)} ({_kind(value)})"
                 )
         object.__setattr__(self, "features", dict(self.features))
 
@@ -342,7 +409,7 @@ class MeasurementConfig:
             raise ConfigError(f"camera must be CameraSettings, got {self.camera!r}")
         if not isinstance(self.subset, int) or isinstance(self.subset, bool):
             raise ConfigError(
-                f"subset must be an integer ≥ {MIN_SUBSET} (px), got {self.subset!r} "
+                f"subset must be an integer ≥ {MIN_SUBSET} (px), got {_shown(self.subset)} "
                 f"({_kind(self.subset)})"
             )
         if self.subset < MIN_SUBSET:
@@ -350,20 +417,35 @@ class MeasurementConfig:
                 f"subset must be an integer ≥ {MIN_SUBSET} (px), got {self.subset}; "
                 "64 is a good start"
             )
+        if self.subset > MAX_SUBSET:
+            raise ConfigError(
+                f"subset must be an integer ≤ {MAX_SUBSET} (px), got {_shown(self.subset)}"
+            )
         if not isinstance(self.upsample, int) or isinstance(self.upsample, bool):
             raise ConfigError(
-                f"upsample must be an integer ≥ 1, got {self.upsample!r} ({_kind(self.upsample)})"
+                f"upsample must be an integer ≥ 1, got {_shown(self.upsample)} "
+                f"({_kind(self.upsample)})"
             )
         if self.upsample < 1:
             raise ConfigError(f"upsample must be an integer ≥ 1, got {self.upsample}")
+        if self.upsample > MAX_UPSAMPLE:
+            raise ConfigError(
+                f"upsample must be an integer ≤ {MAX_UPSAMPLE}, got {_shown(self.upsample)}"
+            )
         if self.mode not in MODES:
             hint = _suggest(self.mode, MODES) if isinstance(self.mode, str) else ""
-            raise ConfigError(f"mode must be 'small' or 'large', got {self.mode!r}{hint}")
+            raise ConfigError(f"mode must be 'small' or 'large', got {_shown(self.mode)}{hint}")
         if self.px_per_mm is not None:
             value = self.px_per_mm
             if not _is_number(value) or not math.isfinite(value) or not value > 0:
                 raise ConfigError(
-                    f"px_per_mm must be a positive number of pixels per millimetre, got {value!r}"
+                    "px_per_mm must be a positive number of pixels per millimetre, got "
+                    f"{_shown(value)}"
+                )
+            if not MIN_PER_MM <= value <= MAX_PER_MM:
+                raise ConfigError(
+                    f"px_per_mm must be from {MIN_PER_MM:g} to {MAX_PER_MM:g} pixels per "
+                    f"millimetre, got {_shown(value)}"
                 )
             object.__setattr__(self, "px_per_mm", float(value))
         points = tuple(self.points)
@@ -371,36 +453,48 @@ class MeasurementConfig:
         object.__setattr__(self, "points", points)
         object.__setattr__(self, "extensometers", extensometers)
 
-        names: list[str] = []
+        for items, most, what in (
+            (points, MAX_POINTS, "points"),
+            (extensometers, MAX_EXTENSOMETERS, "extensometers"),
+        ):
+            if len(items) > most:
+                raise ConfigError(f"{len(items)} {what}: a configuration holds at most {most}")
+
+        # Sets: a check per name, not a scan of those before it (10⁵ names took minutes).
+        names: dict[str, None] = {}
         for k, point in enumerate(points):
             if not isinstance(point, Point):
-                raise ConfigError(f"points[{k}] must be a Point, got {point!r}")
+                raise ConfigError(f"points[{k}] must be a Point, got {_shown(point)}")
+            check_gauge_name(point.name, f"points[{k}]: point")
             if point.name in names:
                 raise ConfigError(
                     f"points[{k}]: two points are named {point.name!r}; names must be unique"
                 )
-            names.append(point.name)
-        gauges: list[str] = []
+            names[point.name] = None
+        gauges: set[str] = set()
         for k, gauge in enumerate(extensometers):
             if not isinstance(gauge, Extensometer):
-                raise ConfigError(f"extensometers[{k}] must be an Extensometer, got {gauge!r}")
+                raise ConfigError(
+                    f"extensometers[{k}] must be an Extensometer, got {_shown(gauge)}"
+                )
+            check_gauge_name(gauge.name, f"extensometers[{k}]: extensometer")
             if gauge.name in gauges:
                 raise ConfigError(
                     f"extensometers[{k}]: two extensometers are named {gauge.name!r}; "
                     "names must be unique"
                 )
-            gauges.append(gauge.name)
+            gauges.add(gauge.name)
             for end in ("a", "b"):
                 target = getattr(gauge, end)
                 if target not in names:
                     raise ConfigError(
-                        f"extensometers[{k}] ({gauge.name!r}): {end} = {target!r} is not a "
-                        f"point{_suggest(target, names)}; points are {names}"
+                        f"extensometers[{k}] ({gauge.name!r}): {end} = {_shown(target)} is not a "
+                        f"point{_suggest(target, names)}; points are {_listed(names)}"
                     )
         if self.reference_point is not None and self.reference_point not in names:
             raise ConfigError(
-                f"reference_point {self.reference_point!r} is not a point"
-                f"{_suggest(str(self.reference_point), names)}; points are {names}"
+                f"reference_point {_shown(self.reference_point)} is not a point"
+                f"{_suggest(str(self.reference_point), names)}; points are {_listed(names)}"
             )
 
     def as_dict(self) -> dict[str, Any]:
@@ -515,7 +609,7 @@ def _number(table: Mapping[str, Any], key: str, where: str) -> float:
     value = table[key]
     if not _is_number(value) or not math.isfinite(value):
         raise ConfigError(
-            f"{where}{key} must be a finite number (px), got {value!r} ({_kind(value)})"
+            f"{where}{key} must be a finite number (px), got {_shown(value)} ({_kind(value)})"
         )
     return float(value)
 
@@ -525,7 +619,7 @@ def _name(table: Mapping[str, Any], key: str, where: str) -> str:
         raise ConfigError(f"{where}missing {key!r}")
     value = table[key]
     if not isinstance(value, str):
-        raise ConfigError(f"{where}{key} must be a string, got {value!r} ({_kind(value)})")
+        raise ConfigError(f"{where}{key} must be a string, got {_shown(value)} ({_kind(value)})")
     return value
 
 
@@ -536,7 +630,7 @@ def _tables(data: Mapping[str, Any], key: str) -> list[Mapping[str, Any]]:
         raise ConfigError(f"{key} must be an array of tables, got {_kind(value)}; {hint}")
     for k, entry in enumerate(value):
         if not isinstance(entry, dict):
-            raise ConfigError(f"{key}[{k}] must be a table, got {entry!r}; {hint}")
+            raise ConfigError(f"{key}[{k}] must be a table, got {_shown(entry)}; {hint}")
     return value
 
 
@@ -567,7 +661,7 @@ def _from_dict(data: Mapping[str, Any]) -> MeasurementConfig:
     reference = data.get("reference_point")
     if reference is not None and not isinstance(reference, str):
         raise ConfigError(
-            f"reference_point must be the name of a point (a string), got {reference!r} "
+            f"reference_point must be the name of a point (a string), got {_shown(reference)} "
             f"({_kind(reference)})"
         )
     defaults = MeasurementConfig()
@@ -613,23 +707,49 @@ def load_config(path: str | os.PathLike[str]) -> MeasurementConfig:
     except UnicodeDecodeError as error:
         raise ConfigError(f"{path}: not a UTF-8 text file ({error})") from None
     try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as error:
-        raise ConfigError(f"{path}: TOML syntax error: {error}") from None
-    try:
-        return _from_dict(data)
+        return loads_config(text)
     except ConfigError as error:
         raise ConfigError(f"{path}: {error}") from None
+
+
+def loads_config(text: str) -> MeasurementConfig:
+    """Read and validate a measurement configuration from the text of a TOML file.
+
+    Parameters
+    ----------
+    text : str
+        What `load_config` reads from a file.
+
+    Returns
+    -------
+    MeasurementConfig
+        The validated configuration.
+
+    Raises
+    ------
+    ConfigError
+        As `load_config`, without the file's name; also for arrays or tables nested too
+        deeply for the parser (hundreds of levels: no configuration has more than three).
+    """
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as error:
+        raise ConfigError(f"TOML syntax error: {error}") from None
+    except RecursionError:
+        raise ConfigError(
+            "TOML nested too deeply: a configuration has three levels at most"
+        ) from None
+    return _from_dict(data)
 
 
 def _split(text: Any, option: str, form: str, example: str) -> tuple[str, list[str]]:
     usage = f"{option} expects {form}, for example {option} {example}"
     if not isinstance(text, str) or text.count("=") != 1:
-        raise ConfigError(f"{usage}; got {text!r}")
+        raise ConfigError(f"{usage}; got {_shown(text)}")
     name, _, rest = text.partition("=")
     parts = [part.strip() for part in rest.split(",")]
     if not name.strip() or len(parts) != 2 or not all(parts):
-        raise ConfigError(f"{usage}; got {text!r}")
+        raise ConfigError(f"{usage}; got {_shown(text)}")
     return name.strip(), parts
 
 
@@ -665,14 +785,14 @@ def parse_point(text: str) -> Point:
             value = math.nan
         if not math.isfinite(value):
             raise ConfigError(
-                f"--point expects NAME=X,Y (px), for example --point p1=120,200; in {text!r} "
-                f"{axis} = {part!r} is not a finite number"
+                f"--point expects NAME=X,Y (px), for example --point p1=120,200; in {_shown(text)} "
+                f"{axis} = {_shown(part)} is not a finite number"
             )
         coordinates.append(value)
     try:
         return Point(name, coordinates[0], coordinates[1])
     except InvalidInputError as error:
-        raise ConfigError(f"--point {text!r}: {error}") from None
+        raise ConfigError(f"--point {_shown(text)}: {error}") from None
 
 
 def parse_extensometer(text: str) -> Extensometer:
@@ -702,7 +822,7 @@ def parse_extensometer(text: str) -> Extensometer:
     try:
         return Extensometer(name, a, b)
     except InvalidInputError as error:
-        raise ConfigError(f"--extensometer {text!r}: {error}") from None
+        raise ConfigError(f"--extensometer {_shown(text)}: {error}") from None
 
 
 def merge(
