@@ -37,7 +37,8 @@ from rtcorr.io.writers import write_sequence
 
 def _mraw(folder: Path, frames: int, size: int) -> str:
     specimen = Specimen(shape=(size, size), motions=[Translation(u=30.0, v=-20.0)])
-    base = [specimen.frame(k) for k in range(64)]  # a cycle of 64 distinct frames
+    # A cycle of 64 frames, all moved by the translation (frame 0 would be at rest).
+    base = [specimen.frame(k) for k in range(1, 65)]
     images = (np.clip(base[k % 64], 0, 255).astype(np.uint8) for k in range(frames))
     return str(write_sequence(images, folder / f"seq{frames}", format="mraw", fps=10000.0))
 

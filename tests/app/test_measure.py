@@ -91,12 +91,40 @@ def test_synth_then_measure_matches_the_truth(tmp_path: Path, fmt: str, depth: i
     for name in ("a", "b"):
         for axis in "uv":
             column = f"{name}_{axis}"
-            expected = truth[column] - truth[column][0]  # the first frame is the reference
-            np.testing.assert_allclose(measured[column], expected, atol=0.003)
+            # The truth is relative to frame 0, as the measurement is.
+            np.testing.assert_allclose(measured[column], truth[column], atol=0.003)
     np.testing.assert_allclose(measured["time_s"], truth["time_s"], atol=1e-6)
     np.testing.assert_allclose(measured["gauge_strain"], 0.0, atol=2e-5)
     assert (out / "plot.png").stat().st_size > 1000
     assert "complete: 12 frames" in result.output
+
+
+@pytest.mark.parametrize(
+    ("motion", "moved", "px"),
+    [
+        ("translation&u=0.4&v=-0.2", {"a_u": 0.4, "a_v": -0.2, "b_u": 0.4, "b_v": -0.2}, 0.003),
+        # Under strain a subset reports the displacement at its texture's centroid.
+        ("strain&exx=0.002", {"a_u": -0.159, "b_u": 0.161, "a_v": 0.0}, 0.01),
+    ],
+)
+def test_a_constant_motion_starts_at_rest_and_measures_as_its_truth(
+    tmp_path: Path, motion: str, moved: dict[str, float], px: float
+) -> None:
+    # The examples of docs/measure.md: frame 0 is at rest, the offset holds from frame 1 on.
+    source = _synth(tmp_path, "tiff-stack", motion, frames=3)
+    truth = _truth(source.parent / "truth.csv")
+    out = tmp_path / "results"
+    result = RUNNER.invoke(
+        app, ["measure", str(source), "--out", str(out), "--upsample", "1000", *POINTS]
+    )
+    assert result.exit_code == 0, result.output
+    measured = read_results(out)
+    for column, value in moved.items():
+        np.testing.assert_allclose(truth[column], [0.0, value, value], atol=1e-12)
+    for column in ("a_u", "a_v", "b_u", "b_v"):
+        np.testing.assert_allclose(measured[column], truth[column], atol=px)
+    strain = (truth["b_u"] - truth["a_u"]) / 160.0
+    np.testing.assert_allclose(measured["gauge_strain"], strain, atol=5e-5)
 
 
 def test_inline_options_and_config_file_agree(tmp_path: Path) -> None:

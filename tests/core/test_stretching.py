@@ -26,7 +26,7 @@ def exact() -> tuple[np.ndarray, dict[float, np.ndarray]]:
     """The analytic reference and exactly rendered stretched frames, unquantised."""
     reference = Specimen(SHAPE, quantize=False).reference()
     frames = {
-        e: Specimen(SHAPE, quantize=False, motions=[UniformStrain(exx=e)]).frame(0)
+        e: Specimen(SHAPE, quantize=False, motions=[UniformStrain(exx=e)]).frame(1)
         for e in (0.01, 0.05)
     }
     return reference, frames

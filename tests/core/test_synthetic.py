@@ -160,7 +160,7 @@ def test_integer_translation_shifts_the_reference_exactly() -> None:
     u, v = 3, -2
     specimen = Specimen(SHAPE, motions=[Translation(u=u, v=v)], quantize=False)
     reference = specimen.reference()
-    current = specimen.frame(0)
+    current = specimen.frame(1)
     rows, cols = SHAPE
     # current[y + v, x + u] == reference[y, x] for every (x, y) with both inside.
     yy, xx = np.mgrid[2:rows, 0 : cols - 3]
@@ -178,7 +178,7 @@ def test_any_integer_translation_shifts_exactly(u: int, v: int) -> None:
     shape = (40, 56)
     specimen = Specimen(shape, motions=Translation(u=u, v=v), quantize=False, seed=3)
     reference = specimen.reference()
-    current = specimen.frame(0)
+    current = specimen.frame(1)
     rows, cols = shape
     y0, y1 = max(0, -v), min(rows, rows - v)
     x0, x1 = max(0, -u), min(cols, cols - u)
@@ -193,7 +193,7 @@ def test_subpixel_translation_is_the_analytic_pattern_moved(
 ) -> None:
     u, v = 0.37, -0.81
     specimen = Specimen(SHAPE, motions=[Translation(u=u, v=v)], quantize=False, sampling=sampling)
-    current = specimen.frame(0)
+    current = specimen.frame(1)
     r, c = sample_pixels(SHAPE, 60, seed=1)
     # current(x, y) = reference(x - u, y - v): the material at x - u has moved to x.
     expected = continuous_reference(specimen, c - u, r - v, sampling=sampling)
@@ -228,15 +228,15 @@ def test_cut_off_changes_the_pattern_by_less_than_its_bound() -> None:
 )
 def test_any_subpixel_translation_is_exact(u: float, v: float) -> None:
     specimen = Specimen((32, 44), motions=[Translation(u=u, v=v)], quantize=False, seed=5)
-    current = specimen.frame(0)
+    current = specimen.frame(1)
     r, c = sample_pixels((32, 44), 20, seed=0)
     expected = continuous_reference(specimen, c - u, r - v)
     np.testing.assert_allclose(current[r, c], expected, rtol=0, atol=1e-9)
 
 
 def test_whole_pixel_steps_between_subpixel_offsets_are_exact_shifts() -> None:
-    a = Specimen(SHAPE, motions=[Translation(u=0.37, v=0.2)], quantize=False).frame(0)
-    b = Specimen(SHAPE, motions=[Translation(u=1.37, v=2.2)], quantize=False).frame(0)
+    a = Specimen(SHAPE, motions=[Translation(u=0.37, v=0.2)], quantize=False).frame(1)
+    b = Specimen(SHAPE, motions=[Translation(u=1.37, v=2.2)], quantize=False).frame(1)
     np.testing.assert_allclose(b[2:, 1:], a[:-2, :-1], rtol=0, atol=1e-9)
 
 
@@ -251,7 +251,7 @@ def test_velocity_moves_the_pattern_in_time() -> None:
 def test_uniform_strain_renders_the_exact_mapped_pattern() -> None:
     exx, eyy = 0.02, -0.015
     specimen = Specimen(SHAPE, motions=[UniformStrain(exx=exx, eyy=eyy)], quantize=False)
-    current = specimen.frame(0)
+    current = specimen.frame(1)
     rows, cols = SHAPE
     cx, cy = (cols - 1) / 2, (rows - 1) / 2
     r, c = sample_pixels(SHAPE, 60, seed=3)
@@ -268,7 +268,7 @@ def test_uniform_strain_renders_the_exact_mapped_pattern() -> None:
     )
     assert np.abs(moved + 127.5 - current).max() > 1.0
     # Consistency with the truth function: x_ref + u(x_ref) lands on the pixel.
-    u, v = specimen.displacement(x_ref, y_ref, 0.0)
+    u, v = specimen.displacement(x_ref, y_ref, 1 / specimen.fps)
     np.testing.assert_allclose(x_ref + u, c, atol=1e-12)
     np.testing.assert_allclose(y_ref + v, r, atol=1e-12)
 
@@ -282,7 +282,7 @@ def test_empty_pattern_is_the_background() -> None:
 def test_folding_motion_is_refused() -> None:
     specimen = Specimen(SHAPE, motions=[UniformStrain(exx=-1.5)])
     with pytest.raises(ValueError, match="folds"):
-        specimen.frame(0)
+        specimen.frame(1)
 
 
 def test_harmonic_and_jitter_frames_are_their_translation() -> None:
@@ -316,8 +316,8 @@ def test_vibration_frames_move_each_speckle_by_its_local_displacement() -> None:
 
 def test_margin_brings_new_pattern_in() -> None:
     shift = Translation(u=40.0)
-    covered = Specimen(SHAPE, motions=[shift], margin=64.0).frame(0)
-    bare = Specimen(SHAPE, motions=[shift], margin=0.0).frame(0)
+    covered = Specimen(SHAPE, motions=[shift], margin=64.0).frame(1)
+    bare = Specimen(SHAPE, motions=[shift], margin=0.0).frame(1)
     # The left 40 columns show material from the margin: pattern, not an empty border.
     assert covered[:, :30].std() > 20
     assert bare[:, :30].std() < 2
@@ -337,20 +337,27 @@ def test_translation_truth() -> None:
     assert u.shape == v.shape == (2, 3)
     np.testing.assert_allclose(u, 2.5)
     np.testing.assert_allclose(v, -2.25)
+    # At rest at t = 0 (frame 0, the reference); the offset is there at any t > 0.
     u0, v0 = motion.displacement(3.0, 4.0, 0.0)
     assert isinstance(u0, np.ndarray)
-    assert (float(u0), float(v0)) == (1.5, -0.25)
+    assert (float(u0), float(v0)) == (0.0, 0.0)
+    u1, v1 = motion.displacement(3.0, 4.0, 1e-9)
+    assert (float(u1), float(v1)) == pytest.approx((1.5, -0.25))
 
 
 def test_harmonic_truth_is_eq_6_6() -> None:
-    motion = Harmonic(amplitude_u=0.5, amplitude_v=0.93, frequency=0.017, phase=0.3)
     t = np.linspace(0.0, 100.0, 7)
+    u, v = Harmonic(amplitude_u=0.5, amplitude_v=0.93, frequency=0.017).displacement(0, 0, t)
+    np.testing.assert_allclose(u, 0.5 * np.sin(2 * np.pi * 0.017 * t))
+    np.testing.assert_allclose(v, 0.93 * np.sin(2 * np.pi * 0.017 * t))
+    # With a phase, counted from its state at t = 0: it starts at rest.
+    motion = Harmonic(amplitude_u=0.5, amplitude_v=0.93, frequency=0.017, phase=0.3)
     u, v = motion.displacement(0.0, 0.0, t)
-    np.testing.assert_allclose(u, 0.5 * np.sin(2 * np.pi * 0.017 * t + 0.3))
-    np.testing.assert_allclose(v, 0.93 * np.sin(2 * np.pi * 0.017 * t + 0.3))
+    np.testing.assert_allclose(u, 0.5 * (np.sin(2 * np.pi * 0.017 * t + 0.3) - np.sin(0.3)))
+    np.testing.assert_allclose(v, 0.93 * (np.sin(2 * np.pi * 0.017 * t + 0.3) - np.sin(0.3)))
     # The same for every point.
     u2, _ = motion.displacement(np.arange(5.0), 3.0, 12.0)
-    np.testing.assert_allclose(u2, 0.5 * np.sin(2 * np.pi * 0.017 * 12.0 + 0.3))
+    np.testing.assert_allclose(u2, 0.5 * (np.sin(2 * np.pi * 0.017 * 12.0 + 0.3) - np.sin(0.3)))
 
 
 def test_uniform_strain_truth() -> None:
@@ -370,7 +377,7 @@ def test_uniform_strain_centre_defaults_to_the_frame_centre() -> None:
     (motion,) = specimen.motions
     assert isinstance(motion, UniformStrain)
     assert motion.centre == ((cols - 1) / 2, (rows - 1) / 2)
-    u, v = specimen.displacement([0.0, (cols - 1) / 2], [0.0, (rows - 1) / 2], 0.0)
+    u, v = specimen.displacement([0.0, (cols - 1) / 2], [0.0, (rows - 1) / 2], 0.01)
     np.testing.assert_allclose(u, [-0.01 * (cols - 1) / 2, 0.0], atol=1e-15)
     np.testing.assert_allclose(v, [-0.03 * (rows - 1) / 2, 0.0], atol=1e-15)
     # An explicit centre is kept.
@@ -416,6 +423,30 @@ def test_vibration_length_defaults_to_the_frame_width() -> None:
 def test_vibration_refuses_bad_parameters(kwargs: dict[str, object], match: str) -> None:
     with pytest.raises(ValueError, match=match):
         Vibration(**kwargs)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize(
+    "motion",
+    [
+        Translation(u=1.5, v=-0.25, velocity_u=2.0),
+        Harmonic(amplitude_u=2.0, amplitude_v=-1.0, frequency=3.0, phase=1.1),
+        UniformStrain(exx=0.02, eyy=-0.01, exx_rate=0.1),
+        Vibration(amplitude=2.0, frequency=5.0, mode=2, phase=0.7),
+        CameraJitter(amplitude=1.0, seed=3),
+    ],
+    ids=lambda motion: type(motion).__name__,
+)
+def test_every_motion_starts_at_rest_in_frame_0(motion: Motion) -> None:
+    # Frame 0 is the reference state, as rtcorr measure takes it; frame 1 has moved.
+    specimen = Specimen(SHAPE, motions=[motion], quantize=False)
+    p = specimen.speckles
+    u, v = specimen.displacement(p.x, p.y, 0.0)
+    np.testing.assert_allclose(u, 0.0, atol=1e-12)
+    np.testing.assert_allclose(v, 0.0, atol=1e-12)
+    np.testing.assert_allclose(specimen.frame(0), specimen.reference(), rtol=0, atol=1e-9)
+    u, v = specimen.displacement(p.x, p.y, 1 / specimen.fps)
+    assert np.abs(u).max() + np.abs(v).max() > 0.01
+    assert np.abs(specimen.frame(1) - specimen.reference()).max() > 1.0
 
 
 def test_superposed_motions_add() -> None:

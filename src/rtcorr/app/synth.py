@@ -5,7 +5,9 @@ as ``synthetic:`` sources), writes the frames losslessly with
 :func:`rtcorr.io.writers.write_sequence`, and beside them the truth: ``truth.csv`` with
 the exact displacement of each requested point in each frame (the columns of
 ``results.csv``: ``frame``, ``time_s``, ``P_u``, ``P_v``) and ``truth.json`` with the
-parameters. So a user can check a set-up end to end, and the tests can check every reader.
+parameters. Every motion is at rest in frame 0, so the truth is relative to frame 0, as
+``rtcorr measure`` reports it: ``translation&u=0.4`` is 0 in frame 0 and 0.4 px after.
+So a user can check a set-up end to end, and the tests can check every reader.
 """
 
 from __future__ import annotations

@@ -16,7 +16,13 @@ Motion models
 A motion is any object with ``displacement(x, y, t) -> (u, v)`` (the `Motion` protocol):
 the displacement in px of the material points at reference coordinates ``x, y`` at time
 ``t`` in s. The built-in models are frozen dataclasses: `Translation`, `Harmonic`,
-`UniformStrain`, `Vibration` and `CameraJitter`. Models whose defaults depend on the frame
+`UniformStrain`, `Vibration` and `CameraJitter`. Every one of them is at rest at
+``t = 0``: frame 0 shows the reference state, as a recording does to ``rtcorr measure``,
+which measures every frame against its first. So the truth of a frame is also what a
+measurement relative to frame 0 gives. A constant offset (`Translation`'s ``u, v``,
+`UniformStrain`'s ``exx, eyy``) is a step: it holds at every ``t > 0``, from frame 1 on;
+an oscillation (`Harmonic`, `Vibration`, `CameraJitter`) is counted from its state at
+``t = 0``. Models whose defaults depend on the frame
 (the centre of a strain, the length of a vibrating beam) leave them as ``None`` and offer
 ``resolve(shape)``, which returns a copy with the defaults filled in; a `Specimen` calls it
 for every motion it is given, so ``Specimen(motions=[UniformStrain(exx=0.01)])`` strains
@@ -79,9 +85,11 @@ class Motion(Protocol):
     """What a `Specimen` needs of a motion model.
 
     A motion maps material points at reference coordinates ``x, y`` (px) and a time ``t``
-    (s) to their displacement ``(u, v)`` in px. Models whose parameters default to values
-    that depend on the frame may also define ``resolve(shape) -> Motion``; a `Specimen`
-    calls it with its ``(rows, cols)`` before using the model.
+    (s) to their displacement ``(u, v)`` in px. It should be zero at ``t = 0``, so that
+    frame 0 is the reference state (the built-in models are). Models whose parameters
+    default to values that depend on the frame may also define
+    ``resolve(shape) -> Motion``; a `Specimen` calls it with its ``(rows, cols)`` before
+    using the model.
     """
 
     def displacement(
@@ -119,6 +127,11 @@ def _spread(value: Any, shape: tuple[int, ...]) -> FloatArray:
     return np.array(np.broadcast_to(value, shape), dtype=np.float64)
 
 
+def _step(t: FloatArray) -> FloatArray:
+    # The constant offsets hold after t = 0 only: frame 0 is the reference, at rest.
+    return np.asarray(t > 0, dtype=np.float64)
+
+
 def _array(value: Any) -> FloatArray:
     # Arithmetic on 0-d arrays gives NumPy scalars; callers are promised arrays.
     return np.array(value, dtype=np.float64)
@@ -126,18 +139,20 @@ def _array(value: Any) -> FloatArray:
 
 @dataclass(frozen=True)
 class Translation:
-    """Rigid translation, constant or at a constant velocity.
+    """Rigid translation: a step from rest, a constant velocity, or both.
 
     Parameters
     ----------
     u, v : float
-        Displacement at ``t = 0`` in px, ``u`` to the right, ``v`` downwards.
+        Offset in px at every ``t > 0`` (from frame 1 on), ``u`` to the right, ``v``
+        downwards; at ``t = 0`` (frame 0) the material is at rest.
     velocity_u, velocity_v : float
         Velocity in px/s.
 
     Notes
     -----
-    ``u(t) = u + velocity_u * t`` and ``v(t) = v + velocity_v * t`` for every point.
+    ``u(t) = u H(t) + velocity_u * t`` and ``v(t) = v H(t) + velocity_v * t`` for every
+    point, with ``H(t) = 1`` for ``t > 0`` and 0 otherwise: zero at ``t = 0``.
     """
 
     u: float = 0.0
@@ -163,9 +178,10 @@ class Translation:
             Displacements in px, float64, of the broadcast shape of `x`, `y` and `t`.
         """
         ta, shape = _rigid(x, y, t)
+        step = _step(ta)
         return (
-            _spread(self.u + self.velocity_u * ta, shape),
-            _spread(self.v + self.velocity_v * ta, shape),
+            _spread(self.u * step + self.velocity_u * ta, shape),
+            _spread(self.v * step + self.velocity_v * ta, shape),
         )
 
 
@@ -184,8 +200,9 @@ class Harmonic:
 
     Notes
     -----
-    ``u(t) = amplitude_u * sin(2π frequency t + phase)``, likewise ``v``, the same for
-    every point (eq. 6.6 of [1]_).
+    ``u(t) = amplitude_u * (sin(2π frequency t + phase) - sin(phase))``, likewise ``v``,
+    the same for every point: eq. 6.6 of [1]_ counted from its state at ``t = 0``, so that
+    it starts at rest (with the default phase 0, exactly eq. 6.6).
 
     References
     ----------
@@ -216,7 +233,7 @@ class Harmonic:
             Displacements in px, float64, of the broadcast shape of `x`, `y` and `t`.
         """
         ta, shape = _rigid(x, y, t)
-        s = np.sin(2.0 * np.pi * self.frequency * ta + self.phase)
+        s = np.sin(2.0 * np.pi * self.frequency * ta + self.phase) - math.sin(self.phase)
         return _spread(self.amplitude_u * s, shape), _spread(self.amplitude_v * s, shape)
 
 
@@ -227,7 +244,8 @@ class UniformStrain:
     Parameters
     ----------
     exx, eyy : float
-        Engineering normal strains at ``t = 0`` along x (columns) and y (rows).
+        Engineering normal strains along x (columns) and y (rows) at every ``t > 0``
+        (from frame 1 on); at ``t = 0`` (frame 0) the material is unstrained.
     exx_rate, eyy_rate : float
         Strain rates in 1/s.
     centre : tuple of float or None
@@ -237,8 +255,9 @@ class UniformStrain:
 
     Notes
     -----
-    ``u = (exx + exx_rate t) (x - cx)`` and ``v = (eyy + eyy_rate t) (y - cy)``; there is
-    no shear. A `Specimen` renders this motion exactly: the speckle centres move with the
+    ``u = (exx H(t) + exx_rate t) (x - cx)`` and ``v = (eyy H(t) + eyy_rate t) (y - cy)``
+    with ``H(t) = 1`` for ``t > 0`` and 0 otherwise (zero at ``t = 0``); there is no
+    shear. A `Specimen` renders this motion exactly: the speckle centres move with the
     field and the speckle widths stretch by ``1 + exx`` and ``1 + eyy``.
     """
 
@@ -296,8 +315,9 @@ class UniformStrain:
             )
         cx, cy = self.centre
         xa, ya, ta = _broadcast(x, y, t)
-        u = (self.exx + self.exx_rate * ta) * (xa - cx)
-        v = (self.eyy + self.eyy_rate * ta) * (ya - cy)
+        step = _step(ta)
+        u = (self.exx * step + self.exx_rate * ta) * (xa - cx)
+        v = (self.eyy * step + self.eyy_rate * ta) * (ya - cy)
         return _array(u), _array(v)
 
 
@@ -327,7 +347,8 @@ class Vibration:
     Notes
     -----
     The displacement along `axis` is
-    ``amplitude * sin(mode π x / length) * sin(2π frequency t + phase)``; the other
+    ``amplitude * sin(mode π x / length) * (sin(2π frequency t + phase) - sin(phase))``,
+    counted from its state at ``t = 0`` so that the beam starts straight; the other
     component is zero. Superpose several instances for several modes. A `Specimen` moves
     each speckle with the field and stretches it by the local ``1 + ∂u/∂x``; the shear
     ``∂v/∂x`` of the bending mode does not deform the speckles (see `Specimen`).
@@ -419,7 +440,7 @@ class Vibration:
         w = (
             self.amplitude
             * self.mode_shape(xa)
-            * np.sin(2.0 * np.pi * self.frequency * ta + self.phase)
+            * (np.sin(2.0 * np.pi * self.frequency * ta + self.phase) - math.sin(self.phase))
         )
         zero = np.zeros_like(w)
         return (_array(w), zero) if self.axis == "u" else (zero, _array(w))
@@ -434,7 +455,7 @@ class CameraJitter:
     amplitude : float
         Root mean square of each of ``u`` and ``v`` over a long time, in px.
     seed : int
-        Seed of the frequencies, phases and weights.
+        Seed of the frequencies and weights.
     components : int
         Number of sinusoids per axis.
     frequency_range : tuple of float
@@ -442,11 +463,11 @@ class CameraJitter:
 
     Notes
     -----
-    ``u(t) = Σ_i a_i sin(2π f_i t + φ_i)``, likewise ``v`` with its own draws, from
-    ``np.random.default_rng(seed)``. The weights are scaled so that
-    ``sqrt(Σ_i a_i² / 2) = amplitude``, the long-run RMS of a sum of sinusoids of distinct
-    frequencies. The motion is smooth in ``t``, has zero mean and is the same for every
-    point.
+    ``u(t) = Σ_i a_i sin(2π f_i t)``, likewise ``v`` with its own draws, from
+    ``np.random.default_rng(seed)``: the weights ``a_i`` of either sign. They are scaled so
+    that ``sqrt(Σ_i a_i² / 2) = amplitude``, the long-run RMS of a sum of sinusoids of
+    distinct frequencies. The motion is smooth in ``t``, zero at ``t = 0`` (the camera
+    starts at rest), has zero mean and is the same for every point.
     """
 
     amplitude: float = 0.5
@@ -454,7 +475,6 @@ class CameraJitter:
     components: int = 5
     frequency_range: tuple[float, float] = (1.0, 30.0)
     _frequencies: FloatArray = field(init=False, repr=False, compare=False)
-    _phases: FloatArray = field(init=False, repr=False, compare=False)
     _weights: FloatArray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -479,12 +499,12 @@ class CameraJitter:
         rng = np.random.default_rng(self.seed)
         size = (2, self.components)
         frequencies = rng.uniform(low, high, size)
-        phases = rng.uniform(0.0, 2.0 * np.pi, size)
+        signs = rng.choice([-1.0, 1.0], size)
         weights = rng.uniform(0.5, 1.0, size)
         weights *= self.amplitude / np.sqrt(0.5 * np.sum(weights**2, axis=1, keepdims=True))
+        weights *= signs
         # A frozen dataclass: derived fields are set once, here.
         object.__setattr__(self, "_frequencies", frequencies)
-        object.__setattr__(self, "_phases", phases)
         object.__setattr__(self, "_weights", weights)
 
     def displacement(
@@ -507,10 +527,7 @@ class CameraJitter:
         ta, shape = _rigid(x, y, t)
         # Phases shaped (axis, time, component), summed over the components.
         flat = ta.reshape(-1)
-        arg = (
-            2.0 * np.pi * flat[None, :, None] * self._frequencies[:, None, :]
-            + self._phases[:, None, :]
-        )
+        arg = 2.0 * np.pi * flat[None, :, None] * self._frequencies[:, None, :]
         uv = np.sum(self._weights[:, None, :] * np.sin(arg), axis=-1)
         return _spread(uv[0].reshape(ta.shape), shape), _spread(uv[1].reshape(ta.shape), shape)
 
@@ -843,7 +860,9 @@ class Specimen:
     >>> specimen = Specimen((240, 320), motions=[Translation(u=0.25)], noise=1.0)
     >>> specimen.frame(0).shape, specimen.dtype
     ((240, 320), dtype('uint8'))
-    >>> [float(a) for a in specimen.displacement(10.0, 20.0, 0.0)]
+    >>> [float(a) for a in specimen.displacement(10.0, 20.0, 0.0)]  # frame 0: at rest
+    [0.0, 0.0]
+    >>> [float(a) for a in specimen.displacement(10.0, 20.0, 0.01)]  # frame 1 on
     [0.25, 0.0]
     """
 
@@ -1074,8 +1093,8 @@ class Specimen:
         Notes
         -----
         The noise of the reference is drawn from a stream of its own, independent of the
-        noise of every frame. Without motions at ``t = 0``, ``frame(0)`` shows the same
-        pattern but with other noise.
+        noise of every frame. Every built-in motion is at rest at ``t = 0``, so
+        ``frame(0)`` shows the same pattern but with other noise.
         """
         return self._render(0.0, [self._seed, _REFERENCE_NOISE_STREAM], moved=False)
 

@@ -3,8 +3,10 @@
 The device at the boundary that tests, demos and benchmarks share: frames of a
 `rtcorr.core.synthetic.Specimen` under prescribed motion, with the exact ground truth
 (`SyntheticSource.truth`, `SyntheticSource.specimen`). Frame ``i`` is the image at
-``t = i / fps``; the frames come as fast as they are rendered (about 20-30 ms for
-640 x 480), so wrap the source in `rtcorr.io.sources.realtime` to pace it like a camera.
+``t = i / fps``; every motion is at rest in frame 0 (a constant ``u`` or ``exx`` holds
+from frame 1 on), so the truth is what a measurement against frame 0 reports. The frames
+come as fast as they are rendered (about 20-30 ms for 640 x 480), so wrap the source in
+`rtcorr.io.sources.realtime` to pace it like a camera.
 
 URI grammar
 -----------
@@ -528,7 +530,8 @@ class SyntheticSource(FrameSource):
         Returns
         -------
         u, v : float or ndarray
-            Floats for scalar `x`, `y`; arrays of their broadcast shape otherwise.
+            Floats for scalar `x`, `y`; arrays of their broadcast shape otherwise. Zero
+            in frame 0, the reference state.
         """
         rows, cols = self._shape
         xs = (cols - 1) / 2.0 if x is None else x
