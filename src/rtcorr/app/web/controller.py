@@ -46,7 +46,7 @@ import sys
 import threading
 import time
 import warnings
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -64,7 +64,15 @@ from rtcorr.core.pattern import (
     mean_intensity_gradient,
     subset_quality,
 )
-from rtcorr.io.config import CameraSettings, ConfigError, MeasurementConfig
+from rtcorr.io.config import (
+    MAX_EXTENSOMETERS,
+    MAX_POINTS,
+    CameraSettings,
+    ConfigError,
+    MeasurementConfig,
+    check_gauge_name,
+    loads_config,
+)
 from rtcorr.io.recorders import META_FILE, RESULTS_FILE
 from rtcorr.io.sources import Frame, FrameSequence, FrameSource, open_source, realtime
 
@@ -106,8 +114,11 @@ FOCUS_INTERVAL_MEASURING = 2.0
 STATUS_INTERVAL = 1.0
 #: The displacement noise above which a subset counts as too plain, px.
 PLAIN_CRLB = 0.01
-_NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]{0,63}$")
-_PROJECT = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_. \-]{0,63}$")
+#: A project's name (a folder): as a gauge's, spaces allowed inside; matched whole.
+PROJECT_PATTERN = r"^[A-Za-z0-9_](?:[A-Za-z0-9_. \-]{0,62}[A-Za-z0-9_.\-])?$"
+_PROJECT = re.compile(PROJECT_PATTERN[1:-1])
+#: Most samples per second a setting may ask for, Hz.
+MAX_RATE = 1e6
 
 
 class GuiError(RtcorrError):
@@ -250,21 +261,28 @@ class _Measurement:
 
 
 def _check_name(name: Any, what: str) -> str:
-    if not isinstance(name, str) or not _NAME.match(name):
-        raise InvalidRequestError(
-            f"{what} name {name!r} is not valid: 1 to 64 letters, digits, '_', '.' or '-', "
-            "not starting with '.' or '-'"
-        )
-    return name
+    # The configuration's rule (rtcorr.io.config.NAME_PATTERN), the same for a file.
+    try:
+        return check_gauge_name(name, what)
+    except ConfigError as error:
+        raise InvalidRequestError(str(error)) from None
+
+
+def _shown(value: Any, most: int = 40) -> str:
+    """Return ``repr(value)`` cut to `most` characters: what an answer echoes of an input."""
+    text = repr(value)
+    return text if len(text) <= most else text[: most - 1] + "…"
 
 
 def _finite(value: Any, what: str) -> float:
+    if isinstance(value, bool):
+        raise InvalidRequestError(f"{what} must be a number (px), got {value!r}")
     try:
         number = float(value)
-    except (TypeError, ValueError):
-        raise InvalidRequestError(f"{what} must be a number (px), got {value!r}") from None
+    except (TypeError, ValueError, OverflowError):
+        raise InvalidRequestError(f"{what} must be a number (px), got {_shown(value)}") from None
     if not math.isfinite(number):
-        raise InvalidRequestError(f"{what} must be a finite number (px), got {value!r}")
+        raise InvalidRequestError(f"{what} must be a finite number (px), got {_shown(value)}")
     return number
 
 
@@ -591,11 +609,21 @@ class Controller:
         self._next[kind] += 1
         return f"{kind}{number}"
 
-    def _free_name(self, prefix: str, taken: Sequence[str]) -> str:
+    def _free_name(self, prefix: str, taken: Iterable[str]) -> str:
+        names = set(taken)
         k = 1
-        while f"{prefix}{k}" in taken:
+        while f"{prefix}{k}" in names:
             k += 1
         return f"{prefix}{k}"
+
+    def _room(self, kind: str) -> None:
+        count, most = (
+            (len(self._points), MAX_POINTS)
+            if kind == "point"
+            else (len(self._extensometers), MAX_EXTENSOMETERS)
+        )
+        if count >= most:
+            raise InvalidRequestError(f"{count} {kind}s placed: a set-up holds at most {most}")
 
     def _check_position(self, x: Any, y: Any, subset: int, what: str) -> tuple[float, float]:
         fx, fy = _finite(x, f"{what}: x"), _finite(y, f"{what}: y")
@@ -662,6 +690,7 @@ class Controller:
         """
         with self._lock:
             self._editable()
+            self._room("point")
             fx, fy = self._check_position(x, y, self._settings.subset, "the point")
             if name is None:
                 name = self._free_name("p", [p.name for p in self._points.values()])
@@ -753,6 +782,7 @@ class Controller:
         """
         with self._lock:
             self._editable()
+            self._room("extensometer")
             if name is None:
                 name = self._free_name("e", [g.name for g in self._extensometers.values()])
             self._check_unique(_check_name(name, "extensometer"), "extensometer")
@@ -890,8 +920,8 @@ class Controller:
                 raise InvalidRequestError(
                     f"rate must be a positive number of Hz, or null for every frame, got {rate!r}"
                 )
-            if not math.isfinite(rate):
-                raise InvalidRequestError(f"rate must be finite, got {rate!r}")
+            if not math.isfinite(rate) or rate > MAX_RATE:
+                raise InvalidRequestError(f"rate must be at most {MAX_RATE:g} Hz, got {rate!r}")
         if not isinstance(settings.save_frames, bool):
             raise InvalidRequestError(
                 f"save_frames must be true or false, got {settings.save_frames!r}"
@@ -899,11 +929,11 @@ class Controller:
         project = settings.project
         if (
             not isinstance(project, str)
-            or not _PROJECT.match(project)
+            or not _PROJECT.fullmatch(project)
             or project.strip() != project
         ):
             raise InvalidRequestError(
-                f"project name {project!r} is not valid: 1 to 64 letters, digits, spaces, "
+                f"project name {_shown(project)} is not valid: 1 to 64 letters, digits, spaces, "
                 "'_', '.' or '-', not starting with '.', '-' or a space"
             )
         return settings
@@ -995,17 +1025,21 @@ class Controller:
         InvalidRequestError
             When the text is not a valid config; the message names the bad entry.
         """
-        import tempfile
-
-        from rtcorr.io.config import load_config
-
-        with tempfile.TemporaryDirectory() as folder:
-            path = Path(folder) / "config.toml"
-            path.write_text(text, encoding="utf-8")
-            try:
-                config = load_config(path)
-            except ConfigError as error:
-                raise InvalidRequestError(str(error).replace(f"{path}: ", "")) from None
+        if all(not line.strip() or line.lstrip().startswith("#") for line in text.splitlines()):
+            # An empty body would load the defaults: no points, the set-up wiped.
+            raise InvalidRequestError(
+                "the config is empty: give the TOML text of a config (GET /api/config)"
+            )
+        try:
+            config = loads_config(text)
+        except ConfigError as error:
+            raise InvalidRequestError(str(error)) from None
+        if config.camera is not None and config.camera.cti is not None:
+            # A producer is a library loaded as code: never one named by a page.
+            raise InvalidRequestError(
+                "camera.cti cannot be set from the page: name the GenTL producer on the "
+                "command line (rtcorr measure --cti FILE) or install it (docs/cameras.md)"
+            )
         return self.load_config(config)
 
     def _load(self, config: MeasurementConfig) -> None:
@@ -1290,7 +1324,9 @@ class Controller:
             measurement = self._measurement
             return self._measurement_number, 0 if measurement is None else measurement.samples.count
 
-    def samples(self, since: int = 0, *, most: int = 300) -> dict[str, Any]:
+    def samples(
+        self, since: int = 0, *, most: int = 300, values: int | None = None
+    ) -> dict[str, Any]:
         """Return the samples measured after the first `since` ones, thinned to `most`.
 
         Parameters
@@ -1300,6 +1336,9 @@ class Controller:
         most : int, optional
             At most this many are returned, evenly spread, the newest always among them:
             a plot cannot show more, and the page keeps up whatever the rate.
+        values : int, optional
+            At most about this many numbers in all: fewer samples when there are many
+            gauges (at least one).
 
         Returns
         -------
@@ -1314,6 +1353,9 @@ class Controller:
             number = self._measurement_number
             measurement = self._measurement
             ring = None if measurement is None else measurement.samples
+            if ring is not None and values is not None:
+                width = 2 + 3 * len(ring.points) + 4 * len(ring.extensometers)
+                most = max(1, min(most, values // width))
             count, rows = (0, np.empty((0, 0))) if ring is None else ring.since(since, most)
         batch: dict[str, Any] = {
             "number": number,
