@@ -119,6 +119,11 @@ if typer is not None:
             False, help="Replay a recording at its recorded frame rate, as a live camera."
         ),
         plot: bool = typer.Option(True, help="Draw plot.png in the results folder."),
+        cti: Path | None = typer.Option(
+            None,
+            help="GenTL producer (.cti) for camera:genicam; a config's [camera] cti is "
+            "loaded only if installed (RTCORR_GENTL_CTI, GENICAM_GENTL64_PATH).",
+        ),
     ) -> None:
         """Measure points and extensometers in a recording or a camera, into a folder."""
         from rtcorr.app.measure import run_measure
@@ -141,6 +146,7 @@ if typer is not None:
             save_frames=save_frames,
             realtime=realtime,
             plot=plot,
+            cti=cti,
         )
         raise typer.Exit(code)
 
@@ -470,10 +476,25 @@ if typer is not None:
         ),
         port: int = typer.Option(8765, help="Port to listen on; 0 takes any free port."),
         host: str = typer.Option(
-            "127.0.0.1", help="Address to listen on; any but the loopback requires a token."
+            "127.0.0.1", help="Address to listen on (0.0.0.0: every one; see docs/gui.md)."
         ),
         token: str | None = typer.Option(
-            None, help="Token every request must carry (made and printed off the loopback)."
+            None,
+            help="Token every request must carry, ≥ 16 characters (seen in ps: prefer "
+            "--token-file or RTCORR_TOKEN); made and printed in the address when none is given.",
+        ),
+        token_file: Path | None = typer.Option(
+            None, help="A file holding the token (else the RTCORR_TOKEN variable)."
+        ),
+        no_token: bool = typer.Option(
+            False, "--no-token", help="No token (loopback only): any local user may drive it."
+        ),
+        certfile: Path | None = typer.Option(
+            None, help="Serve HTTPS: the certificate (chain), PEM; the token's cookie is Secure."
+        ),
+        keyfile: Path | None = typer.Option(None, help="The certificate's private key, PEM."),
+        allow_host: list[str] = typer.Option(
+            [], help="Another host name to answer to (a reverse proxy's); repeatable."
         ),
         browser: bool = typer.Option(True, help="Open the page in the default browser."),
         out: Path = typer.Option(
@@ -493,6 +514,11 @@ if typer is not None:
                 host=host,
                 port=port,
                 token=token,
+                token_file=token_file,
+                no_token=no_token,
+                certfile=certfile,
+                keyfile=keyfile,
+                allow_hosts=allow_host,
                 open_browser=browser,
                 out=out,
                 project=project,

@@ -45,10 +45,13 @@ def run_measure(
     save_frames: bool = False,
     realtime: bool = False,
     plot: bool = True,
+    cti: str | Path | None = None,
 ) -> int:
     """Run ``rtcorr measure``; return the exit code (0 done, 2 bad input, 130 interrupted).
 
-    Parameters are those of the command; see ``rtcorr measure --help``.
+    Parameters are those of the command; see ``rtcorr measure --help``. `cti` is the
+    GenTL producer the user names for ``camera:genicam``: a config's ``[camera] cti``
+    is only loaded when it is an installed producer (`trusted_producer`).
     """
     with _log_to_stderr():
         return _measure(
@@ -64,17 +67,33 @@ def run_measure(
             px_per_mm=px_per_mm,
             limits=(frames, duration, rate),
             fps=fps,
+            cti=cti,
             save_frames=save_frames,
             realtime=realtime,
             plot=plot,
         )
 
 
-def _source_options(source: str, settings: Any, fps: float | None) -> dict[str, Any]:
-    """Options for `open_source`: ``fps``, and the ``[camera]`` table for a camera."""
+def _source_options(
+    source: str, settings: Any, fps: float | None, cti: str | Path | None = None
+) -> dict[str, Any]:
+    """Options for `open_source`: ``fps``, and the ``[camera]`` table for a camera.
+
+    A GenTL producer is code that is loaded: the one named by the user (`cti`) is taken;
+    the config's only if it is installed on this machine, else the source is refused.
+    """
+    from rtcorr.io.sources.camera_genicam import trusted_producer
+
     options: dict[str, Any] = {} if fps is None else {"fps": fps}
-    if source.lower().startswith("camera:") and settings.camera is not None:
+    camera = source.lower().startswith("camera:")
+    if camera and settings.camera is not None:
         options.update(settings.camera.options())
+    if cti is not None:
+        if not source.lower().startswith("camera:genicam"):
+            raise RtcorrError(f"--cti names a GenTL producer for camera:genicam, not {source!r}")
+        options["cti"] = str(cti)
+    elif "cti" in options:
+        options["cti"] = trusted_producer(options["cti"], "the config's [camera] cti")
     return options
 
 
@@ -93,7 +112,12 @@ def _log_to_stderr() -> Iterator[None]:
 
 
 def _measure(
-    source: str, *, limits: tuple[Any, Any, Any], fps: float | None, **options: Any
+    source: str,
+    *,
+    limits: tuple[Any, Any, Any],
+    fps: float | None,
+    cti: str | Path | None,
+    **options: Any,
 ) -> int:
     frames, duration, rate = limits
     config, out = options["config"], options["out"]
@@ -113,7 +137,7 @@ def _measure(
                 "no points to measure: give --point NAME=X,Y (repeatable) or a --config file"
             )
         limits = Limits(frames=frames, duration=duration, rate=rate)
-        opened = open_source(source, **_source_options(source, settings, fps))
+        opened = open_source(source, **_source_options(source, settings, fps, cti))
     except (RtcorrError, OSError) as error:
         sys.stderr.write(f"rtcorr measure: {error}\n")
         return 2

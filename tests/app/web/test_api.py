@@ -28,7 +28,7 @@ def client(web_extra: None, controller: Controller):
 
     from rtcorr.app.web.server import create_app
 
-    with TestClient(create_app(controller)) as made:
+    with TestClient(create_app(controller), base_url="http://127.0.0.1") as made:
         yield made
 
 
@@ -252,7 +252,7 @@ def test_measurement_endpoints_and_downloads(client) -> None:
 
 def test_the_websocket_pushes_frames_status_and_samples(client, controller: Controller) -> None:
     controller.add_point(160, 120)
-    with client.websocket_connect("/ws") as ws:
+    with client.websocket_connect("ws://127.0.0.1/ws") as ws:
         ws.send_json(
             {"type": "view", "x0": 0, "y0": 0, "x1": 320, "y1": 240, "width": 160, "height": 120}
         )
@@ -299,7 +299,7 @@ def test_the_page_chooses_a_slower_live_view(client, controller: Controller) -> 
     from rtcorr.app.web.server import PREVIEW_RATE
 
     view = {"type": "view", "x0": 0, "y0": 0, "x1": 320, "y1": 240, "width": 160, "height": 120}
-    with client.websocket_connect("/ws") as ws:
+    with client.websocket_connect("ws://127.0.0.1/ws") as ws:
         ws.send_json(view)
         fast = _previews(ws, 2.0)
         ws.send_json(view | {"fps": 1})
@@ -330,7 +330,7 @@ def test_a_slower_live_view_ticks_slower_and_keeps_the_status_rate(
 
     controller.progress = counted  # type: ignore[method-assign]
     view = {"type": "view", "x0": 0, "y0": 0, "x1": 320, "y1": 240, "width": 160, "height": 120}
-    with client.websocket_connect("/ws") as ws:
+    with client.websocket_connect("ws://127.0.0.1/ws") as ws:
         ws.send_json(view | {"fps": 1})
         _previews(ws, 0.5)  # what was on its way
         ticks.clear()

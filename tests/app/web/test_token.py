@@ -8,7 +8,7 @@ import pytest
 
 from rtcorr.app.web.controller import Controller
 
-TOKEN = "s3cret-token"
+TOKEN = "s3cret-token-of-the-tests"
 
 
 @pytest.fixture
@@ -18,7 +18,10 @@ def client(web_extra: None, tmp_path: Path):
     from rtcorr.app.web.server import create_app
 
     controller = Controller("synthetic:?size=320x240&fps=50", out=tmp_path)
-    with controller, TestClient(create_app(controller, token=TOKEN)) as made:
+    with (
+        controller,
+        TestClient(create_app(controller, token=TOKEN), base_url="http://127.0.0.1") as made,
+    ):
         yield made
 
 
@@ -49,23 +52,37 @@ def test_the_bearer_header_is_accepted(client) -> None:
 
 
 def test_the_query_token_sets_a_cookie(client) -> None:
-    page = client.get("/", params={"token": TOKEN})
-    assert page.status_code == 200
-    assert "HttpOnly" in page.headers["set-cookie"]
+    page = client.get("/", params={"token": TOKEN, "x": "1"}, follow_redirects=False)
+    # The page's first load sets the cookie and drops the token from the address.
+    assert page.status_code == 303
+    assert page.headers["location"] == "/?x=1"
+    cookie = page.headers["set-cookie"]
+    assert "HttpOnly" in cookie
+    assert "SameSite=Strict" in cookie
+    assert "Secure" not in cookie  # plain HTTP: a Secure cookie would not come back
     # From now on the cookie carries it, as in the browser.
+    assert client.get("/").status_code == 200
     assert client.get("/api/state").status_code == 200
+    # A script's ?token= on another route is answered directly, with the cookie.
+    client.cookies.clear()
+    answer = client.get("/api/state", params={"token": TOKEN})
+    assert answer.status_code == 200
+    assert "set-cookie" in answer.headers
 
 
 def test_the_websocket_needs_the_token(client) -> None:
     from starlette.websockets import WebSocketDisconnect
 
-    with pytest.raises(WebSocketDisconnect) as refused, client.websocket_connect("/ws") as ws:
+    with (
+        pytest.raises(WebSocketDisconnect) as refused,
+        client.websocket_connect("ws://127.0.0.1/ws") as ws,
+    ):
         ws.receive()
     assert refused.value.code == 1008
-    with client.websocket_connect(f"/ws?token={TOKEN}") as ws:
+    with client.websocket_connect(f"ws://127.0.0.1/ws?token={TOKEN}") as ws:
         assert ws.receive()  # a preview frame or a status message
     client.get("/", params={"token": TOKEN})
-    with client.websocket_connect("/ws") as ws:
+    with client.websocket_connect("ws://127.0.0.1/ws") as ws:
         assert ws.receive()
 
 
@@ -78,7 +95,7 @@ def test_off_the_loopback_a_token_is_made(monkeypatch: pytest.MonkeyPatch, tmp_p
     assert not server.is_loopback("0.0.0.0")
     seen: dict[str, object] = {}
 
-    def fake_serve(controller, *, host, port, token, on_ready):
+    def fake_serve(controller, *, host, port, token, on_ready, **tls_and_hosts):
         seen.update(host=host, token=token)
         on_ready(f"http://{host}:{port}/?token={token}")
 

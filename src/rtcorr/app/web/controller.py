@@ -1637,17 +1637,20 @@ class Controller:
                 f"there are {sorted(known)}"
             )
         folder = self.project_folder / name
+        # A link out of the project (results.csv → /etc/passwd) is not the app's to serve.
+        root = self.project_folder.resolve()
+        read = META_FILE if file == "config.toml" else file
+        path = (folder / read).resolve()
+        if not path.is_relative_to(root) or not path.is_file():
+            raise NotFoundError(f"measurement {name!r} has no {read} in its project folder")
         if file == "config.toml":
             try:
-                meta = json.loads((folder / META_FILE).read_text(encoding="utf-8"))
+                meta = json.loads(path.read_text(encoding="utf-8"))
                 return _config_from_dict(meta["config"]).to_toml()
             except (OSError, ValueError, KeyError, TypeError, ConfigError) as error:
                 raise NotFoundError(
                     f"measurement {name!r} has no readable config in its {META_FILE}: {error}"
                 ) from None
-        path = folder / file
-        if not path.is_file():
-            raise NotFoundError(f"measurement {name!r} has no {file}")
         return path
 
 

@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import contextlib
 import os
-import secrets
 import signal
 import sys
 import threading
 import webbrowser
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import IO
 
@@ -58,6 +57,11 @@ def run_gui(
     host: str = "127.0.0.1",
     port: int = 8765,
     token: str | None = None,
+    token_file: str | Path | None = None,
+    no_token: bool = False,
+    certfile: str | Path | None = None,
+    keyfile: str | Path | None = None,
+    allow_hosts: Sequence[str] = (),
     open_browser: bool = True,
     out: str | Path = "rtcorr-data",
     project: str = "default",
@@ -71,11 +75,20 @@ def run_gui(
     source : str, optional
         What to look at (see ``rtcorr measure``); the simulated specimen by default.
     host, port : str, int
-        Where to listen; port 0 takes any free port. Any other address than the loopback
-        requires a token.
+        Where to listen; port 0 takes any free port.
     token : str, optional
-        The token every request must carry; one is made and printed when the address is
-        not the loopback and none is given.
+        The token every request must carry (at least 16 characters; other users see it
+        in ``ps``: prefer `token_file` or ``RTCORR_TOKEN``). When none is given, one is
+        made and printed in the page's address, as Jupyter does.
+    token_file : path, optional
+        A file holding the token.
+    no_token : bool, optional
+        No token on the loopback (any local user and program may then use the app;
+        other sites' pages still may not). Refused on any other address.
+    certfile, keyfile : path, optional
+        Serve HTTPS with this certificate (chain) and key, PEM.
+    allow_hosts : sequence of str, optional
+        More host names to answer to: a reverse proxy's, a DNS alias of the machine.
     open_browser : bool, optional
         Open the page in the default browser, where there is one.
     out : path, optional
@@ -93,13 +106,28 @@ def run_gui(
         0 after Ctrl-C or SIGTERM (a running measurement is ended first); 2 for bad
         input, with the reason on standard error.
     """
-    from rtcorr.app.web.server import is_loopback, serve
+    from rtcorr.app.web import server
+    from rtcorr.app.web.security import is_loopback, new_token, token_from
     from rtcorr.io.config import load_config
     from rtcorr.io.sources.errors import SourceError
 
     out_stream = stream or sys.stdout
-    if token is None and not is_loopback(host):
-        token = secrets.token_urlsafe(18)
+    try:
+        token = token_from(token, token_file)
+        if no_token and (token is not None or not is_loopback(host)):
+            raise GuiError(
+                "--no-token is for the loopback only, without a token given"
+                if token is None
+                else "--no-token with a token given (--token, --token-file or RTCORR_TOKEN)"
+            )
+    except GuiError as error:
+        print(f"rtcorr gui: {error}", file=sys.stderr)
+        return 2
+    # A token given is the user's to keep out of logs; one made is printed (a service's
+    # journal keeps it: give one in a file there).
+    made = token is None and not no_token
+    if made:
+        token = new_token()
     try:
         initial = load_config(config) if config is not None else None
         controller = Controller(
@@ -110,17 +138,29 @@ def run_gui(
         return 2
 
     def ready(url: str) -> None:
+        shown = url if made or not token else url.split("?")[0]
         print(f"rtcorr gui: {controller.source_info()['description']}", file=out_stream)
-        print(f"rtcorr gui: open {url}  (Ctrl-C to quit)", file=out_stream)
-        if token:
+        print(f"rtcorr gui: open {shown}  (Ctrl-C to quit)", file=out_stream)
+        if made:
             print(f"rtcorr gui: token {token}", file=out_stream)
+        elif token:
+            print("rtcorr gui: the token given is required", file=out_stream)
         out_stream.flush()
         if open_browser and _graphical():
             threading.Thread(target=webbrowser.open, args=(url,), daemon=True).start()
 
     with controller, _terminate_as_interrupt():
         try:
-            serve(controller, host=host, port=port, token=token, on_ready=ready)
+            server.serve(
+                controller,
+                host=host,
+                port=port,
+                token=token,
+                certfile=certfile,
+                keyfile=keyfile,
+                allow_hosts=allow_hosts,
+                on_ready=ready,
+            )
         except GuiError as error:
             print(f"rtcorr gui: {error}", file=sys.stderr)
             return 2

@@ -19,9 +19,18 @@ WebSocket ``/ws``
     the measuring machine draws in the CPU the measurement needs).
 
 Authentication
-    Bound to 127.0.0.1, no token is needed unless one is given. With a token, every
-    request and the WebSocket must carry it: ``Authorization: Bearer TOKEN``, or
-    ``?token=TOKEN`` once (the answer sets a cookie that carries it from then on).
+    Bound to the loopback, `LiveServer` needs no token unless one is given (``rtcorr gui``
+    makes one); on any other address it always does, and makes one when none is given.
+    With a token, every request and the WebSocket must carry it: ``Authorization: Bearer
+    TOKEN``, or ``?token=TOKEN`` once (the answer sets a cookie that carries it from then
+    on; the page itself is then loaded again without it in the address).
+
+Other sites
+    In every mode, `~rtcorr.app.web.security.SiteGuard` answers 400 to a ``Host`` the
+    server does not serve (DNS rebinding), 403 to a request or WebSocket from another
+    site's page (``Origin``), 415 to a state-changing request whose body is not JSON, and
+    adds a strict Content-Security-Policy and ``X-Frame-Options: DENY`` (docs/gui.md,
+    Security).
 """
 
 from __future__ import annotations
@@ -31,14 +40,15 @@ import contextlib
 import hmac
 import json
 import logging
+import os
 import socket
 import threading
-from collections.abc import Awaitable, Callable, MutableMapping
+from collections.abc import Awaitable, Callable, Iterable, MutableMapping
 from http.cookies import SimpleCookie
 from importlib import resources
 from pathlib import Path
 from typing import Any, Literal
-from urllib.parse import parse_qs
+from urllib.parse import parse_qs, parse_qsl, urlencode
 
 try:
     from fastapi import FastAPI, Request, WebSocket, WebSocketDisconnect
@@ -51,6 +61,13 @@ except ImportError as error:  # pragma: no cover - depends on the environment
     ) from error
 
 from rtcorr.app.web.controller import Controller, GuiError, InvalidRequestError, View
+from rtcorr.app.web.security import (
+    SiteGuard,
+    allowed_hosts,
+    check_token,
+    is_loopback,
+    new_token,
+)
 from rtcorr.core.errors import RtcorrError
 
 __all__ = [
@@ -173,7 +190,7 @@ class TokenGuard:
 
     def __init__(self, app: App, token: str) -> None:
         self.app = app
-        self.token = token
+        self.token = check_token(token)
 
     def _given(self, scope: Scope) -> tuple[str | None, bool]:
         headers = {key.lower(): value for key, value in scope.get("headers", [])}
@@ -224,10 +241,36 @@ class TokenGuard:
             await self.app(scope, receive, send)
             return
 
+        # Behind a TLS proxy, uvicorn takes the scheme from its X-Forwarded-Proto.
+        secure = "; Secure" if scope.get("scheme") == "https" else ""
+        cookie = (f"{COOKIE}={self.token}; Path=/; HttpOnly; SameSite=Strict{secure}").encode()
+        if scope.get("method") in ("GET", "HEAD") and scope.get("path") == "/":
+            # The page's first load: the cookie carries the token from now on, and the
+            # address bar and the history keep the address without it.
+            rest = [
+                (key, value)
+                for key, value in parse_qsl(scope.get("query_string", b"").decode("latin-1"))
+                if key != "token"
+            ]
+            location = "/" + (f"?{urlencode(rest)}" if rest else "")
+            await send(
+                {
+                    "type": "http.response.start",
+                    "status": 303,
+                    "headers": [
+                        (b"location", location.encode()),
+                        (b"set-cookie", cookie),
+                        (b"cache-control", b"no-store"),
+                        (b"content-length", b"0"),
+                    ],
+                }
+            )
+            await send({"type": "http.response.body", "body": b""})
+            return
+
         async def send_with_cookie(message: Message) -> None:
             if message["type"] == "http.response.start":
-                cookie = f"{COOKIE}={self.token}; Path=/; HttpOnly; SameSite=Strict"
-                message["headers"] = [*message.get("headers", []), (b"set-cookie", cookie.encode())]
+                message["headers"] = [*message.get("headers", []), (b"set-cookie", cookie)]
             await send(message)
 
         await self.app(scope, receive, send_with_cookie)
@@ -247,7 +290,13 @@ def _plotly_js() -> Path:
     return path
 
 
-def create_app(controller: Controller, token: str | None = None) -> FastAPI:
+def create_app(
+    controller: Controller,
+    token: str | None = None,
+    *,
+    hosts: Iterable[str] | None = None,
+    any_ip: bool = False,
+) -> FastAPI:
     """Build the FastAPI app of the live measurement app around a controller.
 
     Parameters
@@ -255,13 +304,27 @@ def create_app(controller: Controller, token: str | None = None) -> FastAPI:
     controller : Controller
         The state and threads; the app neither starts nor closes it.
     token : str, optional
-        When given, every request and the WebSocket must carry it.
+        When given (at least 16 characters), every request and the WebSocket must carry it.
+    hosts : iterable of str, optional
+        The host names served (``Host``); the loopback's by default (`allowed_hosts`).
+    any_ip : bool, optional
+        Serve any IP address in ``Host`` (an address other than the loopback), not only
+        loopback addresses.
 
     Returns
     -------
     FastAPI
-        The app (with the token guard when there is a token).
+        The app, behind the site guard (`~rtcorr.app.web.security.SiteGuard`: Host,
+        Origin and media-type checks, security headers) and the token guard when there
+        is a token.
+
+    Raises
+    ------
+    GuiError
+        For a token under 16 characters.
     """
+    if token is not None:
+        check_token(token)
     app = FastAPI(
         # FastAPI's /docs and /redoc pages load their scripts from a CDN: not here.
         docs_url=None,
@@ -557,6 +620,11 @@ def create_app(controller: Controller, token: str | None = None) -> FastAPI:
 
     if token is not None:
         app.add_middleware(TokenGuard, token=token)
+    # Added last, so outermost: a request from another site is refused before the token
+    # is looked at, and every answer, a refusal included, carries the security headers.
+    app.add_middleware(
+        SiteGuard, hosts=allowed_hosts("127.0.0.1") if hosts is None else hosts, any_ip=any_ip
+    )
     return app
 
 
@@ -576,18 +644,6 @@ def _version() -> str:
     return __version__
 
 
-def is_loopback(host: str) -> bool:
-    """Return True for an address only this machine can reach (127.0.0.0/8, ::1, localhost)."""
-    import ipaddress
-
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
-
-
 class LiveServer:
     """The app served by uvicorn: in the foreground (`run`) or in a thread (`start`, `stop`).
 
@@ -598,12 +654,20 @@ class LiveServer:
     host, port : str, int
         Where to listen; port 0 takes any free port (`url` says which).
     token : str, optional
-        Required on every request when given.
+        Required on every request when given (at least 16 characters). Off the
+        loopback one is always required: when none is given, one is made (`token`).
+    certfile, keyfile : path, optional
+        Serve HTTPS (and WSS) with this certificate chain and private key (PEM); the
+        key may be in `certfile`. The token's cookie is then ``Secure``.
+    allow_hosts : iterable of str, optional
+        More host names to answer to (``Host``), beside the loopback's and, off the
+        loopback, the machine's: a reverse proxy's public name, a DNS alias.
 
     Raises
     ------
     GuiError
-        When the address cannot be listened on.
+        When the address cannot be listened on, the token is too short, or the
+        certificate or key is not a readable file.
 
     Examples
     --------
@@ -622,9 +686,22 @@ class LiveServer:
         host: str = "127.0.0.1",
         port: int = 8765,
         token: str | None = None,
+        certfile: str | os.PathLike[str] | None = None,
+        keyfile: str | os.PathLike[str] | None = None,
+        allow_hosts: Iterable[str] = (),
     ) -> None:
         import uvicorn
 
+        if token is not None:
+            check_token(token)
+        elif not is_loopback(host):
+            token = new_token()
+        #: The token every request must carry (None: none, on the loopback only).
+        self.token = token
+        if keyfile is not None and certfile is None:
+            raise GuiError("a TLS key (--keyfile) needs its certificate (--certfile)")
+        if certfile is not None:
+            _check_tls(certfile, keyfile)
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
         self._socket = socket.socket(family, socket.SOCK_STREAM)
         self._socket.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -638,10 +715,21 @@ class LiveServer:
             ) from None
         self.port = int(self._socket.getsockname()[1])
         shown = f"[{host}]" if ":" in host else host
+        scheme = "https" if certfile is not None else "http"
+        #: The server's address, without the token (for scripts: ``Authorization: Bearer``).
+        self.base_url = f"{scheme}://{shown}:{self.port}/"
         #: The page's address, with ``?token=`` when there is a token.
-        self.url = f"http://{shown}:{self.port}/" + (f"?token={token}" if token else "")
+        self.url = self.base_url + (f"?token={token}" if token else "")
+        app = create_app(
+            controller,
+            token,
+            hosts=allowed_hosts(host, allow_hosts),
+            any_ip=not is_loopback(host),
+        )
         config = uvicorn.Config(
-            create_app(controller, token),
+            app,
+            ssl_certfile=None if certfile is None else os.fspath(certfile),
+            ssl_keyfile=None if keyfile is None else os.fspath(keyfile),
             log_level="warning",
             lifespan="off",
             ws_ping_interval=20,
@@ -691,12 +779,32 @@ class LiveServer:
         self.stop()
 
 
+def _check_tls(certfile: str | os.PathLike[str], keyfile: str | os.PathLike[str] | None) -> None:
+    """Raise `GuiError` unless the certificate and key load (as uvicorn will load them)."""
+    import ssl
+
+    for what, path in (("certificate", certfile), ("key", keyfile)):
+        if path is not None and not Path(path).is_file():
+            raise GuiError(f"the TLS {what} {os.fspath(path)!r} is not a file")
+    try:
+        ssl.create_default_context(ssl.Purpose.CLIENT_AUTH).load_cert_chain(certfile, keyfile)
+    except (OSError, ssl.SSLError) as error:
+        raise GuiError(
+            f"cannot use the TLS certificate {os.fspath(certfile)!r}"
+            + ("" if keyfile is None else f" and key {os.fspath(keyfile)!r}")
+            + f": {error}"
+        ) from None
+
+
 def serve(
     controller: Controller,
     *,
     host: str = "127.0.0.1",
     port: int = 8765,
     token: str | None = None,
+    certfile: str | os.PathLike[str] | None = None,
+    keyfile: str | os.PathLike[str] | None = None,
+    allow_hosts: Iterable[str] = (),
     on_ready: Callable[[str], None] | None = None,
 ) -> None:
     """Serve the app with uvicorn in the foreground until Ctrl-C; `port` 0 takes any free port.
@@ -708,8 +816,18 @@ def serve(
     host, port : str, int
         Where to listen.
     token : str, optional
-        Required on every request when given.
+        Required on every request when given; off the loopback one is made when none is.
+    certfile, keyfile, allow_hosts
+        As `LiveServer`'s: HTTPS, and more host names to answer to.
     on_ready : callable, optional
         Called with the page's URL (with ``?token=`` when there is one) once listening.
     """
-    LiveServer(controller, host=host, port=port, token=token).run(on_ready)
+    LiveServer(
+        controller,
+        host=host,
+        port=port,
+        token=token,
+        certfile=certfile,
+        keyfile=keyfile,
+        allow_hosts=allow_hosts,
+    ).run(on_ready)

@@ -57,7 +57,13 @@ from rtcorr.io.sources._grabber import (
 )
 from rtcorr.io.sources.errors import MissingDependencyError, SourceOpenError
 
-__all__ = ["GenICamCamera", "find_producers", "list_genicam_cameras"]
+__all__ = [
+    "GenICamCamera",
+    "find_producers",
+    "installed_producers",
+    "list_genicam_cameras",
+    "trusted_producer",
+]
 
 _PREFIX = "camera:genicam"
 EXTRA = "pip install 'rtcorr[genicam]'"
@@ -84,7 +90,7 @@ def _harvesters() -> tuple[Any, Any, Any]:
 
 _NO_PRODUCER = (
     "no GenTL producer (.cti) given or found: pass cti=PATH (rtcorr cameras --cti PATH, "
-    f"or cti in the config's [camera] table), set {CTI_VARIABLE}=PATH, or "
+    f"rtcorr measure --cti PATH), set {CTI_VARIABLE}=PATH, or "
     "GENICAM_GENTL64_PATH to the folder of your camera maker's producer (the genicam "
     "package ships a simulated camera's, genicam/viky.cti)"
 )
@@ -129,6 +135,67 @@ def find_producers(cti: str | os.PathLike[str] | Sequence[str] | None = None) ->
                 "path of the .cti your camera's maker installs"
             )
     return [str(p) for p in given]
+
+
+def installed_producers() -> list[str]:
+    """Return the GenTL producers this machine's environment names: the allow-list.
+
+    Those of ``RTCORR_GENTL_CTI`` (that exist) and the ``.cti`` files in the folders of
+    ``GENICAM_GENTL64_PATH`` (``GENICAM_GENTL32_PATH`` on 32-bit Python), the variable
+    the camera makers' installers set: what the user or the installer chose, never a
+    config file's.
+
+    Returns
+    -------
+    list of str
+        Real paths (links resolved), in that order.
+    """
+    given = [p for p in os.environ.get(CTI_VARIABLE, "").split(os.pathsep) if p]
+    variable = "GENICAM_GENTL64_PATH" if struct.calcsize("P") == 8 else "GENICAM_GENTL32_PATH"
+    for folder in os.environ.get(variable, "").split(os.pathsep):
+        if folder:
+            given += sorted(glob.glob(os.path.join(folder, "*.cti")))
+    found: list[str] = []
+    for path in given:
+        real = os.path.realpath(path)
+        if Path(real).is_file() and real not in found:
+            found.append(real)
+    return found
+
+
+def trusted_producer(cti: str | os.PathLike[str], where: str = "the config") -> str:
+    """Return `cti` if it is an installed producer (`installed_producers`), else refuse it.
+
+    A producer is a native library that is loaded, so its code runs: a config, which
+    may come from a download, a colleague or the web app's page, may only name one that
+    is installed. Another must be named by the user, on the command line (``--cti``).
+
+    Parameters
+    ----------
+    cti : path
+        The producer a config names.
+    where : str
+        Where it comes from, for the message.
+
+    Returns
+    -------
+    str
+        `cti`, unchanged.
+
+    Raises
+    ------
+    InvalidInputError
+        If it is not one of the installed producers.
+    """
+    path = os.fspath(cti)
+    if os.path.realpath(path) in installed_producers():
+        return path
+    raise InvalidInputError(
+        f"{where} names the GenTL producer {path!r}, which is not an installed one "
+        f"({CTI_VARIABLE} or GENICAM_GENTL64_PATH): a producer is a library that runs when "
+        "loaded, and a config may come from anyone; to load it, name it yourself: "
+        f"--cti {path}"
+    )
 
 
 class HarvestersFeatures(Features):
