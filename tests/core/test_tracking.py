@@ -15,6 +15,7 @@ from rtcorr import (
     Tracker,
 )
 from rtcorr.core.synthetic import CameraJitter, Harmonic, Specimen, Translation, UniformStrain
+from rtcorr.core.tracking import LOST, PointStatus
 
 SHAPE = (360, 480)  # rows, cols: non-square, so swapped axes show
 GRID = [
@@ -320,3 +321,156 @@ def test_update_many_refuses_bad_blocks() -> None:
     with pytest.raises(InvalidInputError, match="same size"):
         tracker.update_many([specimen.reference()[:-1]])
     assert len(tracker.update_many([])) == 0
+
+
+# -- robustness: never a wrong number reported as good --------------------------------
+
+
+def _errors(sample, u, v):
+    return np.hypot(sample.u - u, sample.v - v)
+
+
+@pytest.mark.parametrize("subset", [32, 48, 64])
+def test_jumps_of_a_third_of_the_subset_are_found_or_lost_never_wrong(subset) -> None:
+    # A knock moves the specimen by N/3 in a random direction, in noise: every point
+    # is either right (within 0.05 px) or lost, and nearly all are found.
+    rng = np.random.default_rng(subset)
+    for noise in (1.0, 2.0):
+        angle = rng.uniform(0, 2 * np.pi)
+        u, v = subset / 3 * np.cos(angle), subset / 3 * np.sin(angle)
+        reference = Specimen(SHAPE, seed=subset, noise=noise).reference()
+        frame = Specimen(SHAPE, seed=subset, noise=noise, motions=[Translation(u=u, v=v)]).frame(1)
+        margin = subset // 2 + subset // 3 + 2
+        points = [
+            Point(f"g{x}_{y}", float(x), float(y))
+            for x in range(margin, SHAPE[1] - margin, 40)
+            for y in range(margin, SHAPE[0] - margin, 40)
+        ]
+        tracker = Tracker(reference, points, subset=subset, upsample=100)
+        sample = tracker.update(frame)
+        error = _errors(sample, u, v)
+        valid = np.isfinite(error)
+        assert (error[valid] <= 0.05).all(), (noise, error[valid].max())
+        assert valid.mean() >= 0.99
+        # The batch path gives the same answers.
+        block = Tracker(reference, points, subset=subset, upsample=100).update_many([frame])
+        np.testing.assert_allclose(block.u[0], sample.u, atol=0.01 + 1e-9)
+
+
+def test_a_point_on_other_material_is_lost_not_wrong() -> None:
+    # The pattern under one point is replaced by another: no peak there is right.
+    reference = Specimen(SHAPE, seed=4, noise=1.0).reference()
+    frame = Specimen(SHAPE, seed=4, noise=1.0, motions=[Translation(u=0.4, v=0.2)]).frame(1)
+    other = Specimen(SHAPE, seed=99, noise=1.0).reference()
+    frame[100:260, 120:280] = other[100:260, 120:280]
+    tracker = Tracker(reference, [Point("patched", 200, 180), Point("fine", 380, 180)])
+    with pytest.warns(DegenerateSubsetWarning, match="lost patched"):
+        sample = tracker.update(frame)
+    assert np.isnan(sample.u[0])
+    assert np.isnan(sample.v[0])
+    assert sample.status[0] & LOST
+    assert abs(sample.u[1] - 0.4) < 0.01
+    assert sample.status[1] == PointStatus.OK
+
+
+def test_subsets_leaving_the_frame_are_measured_on_the_part_inside() -> None:
+    # The top row of a grid moves up by a quarter of its subset: its subsets leave the
+    # frame by N/4 and are measured on what is left, with the edge flag.
+    for subset in (32, 64):
+        u, v = 0.3, -subset / 4
+        reference = Specimen(SHAPE, seed=6, noise=1.0).reference()
+        frame = Specimen(SHAPE, seed=6, noise=1.0, motions=[Translation(u=u, v=v)]).frame(1)
+        top = [Point(f"t{x}", float(x), subset / 2) for x in range(60, 440, 60)]
+        inner = [Point("inner", 240, 180)]
+        tracker = Tracker(reference, top + inner, subset=subset, upsample=1000)
+        for _ in range(2):  # searched for, then followed from the frame before
+            sample = tracker.update(frame)
+            error = _errors(sample, u, v)
+            assert np.isfinite(error).all()
+            assert error.max() <= 0.02, error
+            assert (sample.status[:-1] == PointStatus.EDGE).all()
+            assert sample.status[-1] == PointStatus.OK
+        block = Tracker(reference, top + inner, subset=subset, upsample=1000).update_many([frame])
+        np.testing.assert_allclose(block.v[0], sample.v, atol=1e-3 + 1e-9)
+
+
+def test_a_subset_mostly_out_of_the_frame_is_lost_with_its_reason() -> None:
+    # Followed frame by frame up and out of the frame: measured while half of the
+    # subset is inside, then lost as out of the frame.
+    reference = Specimen(SHAPE, seed=6).reference()
+    tracker = Tracker(reference, [Point("top", 200, 16), Point("mid", 200, 180)], subset=32)
+    for v in (-2.0, -5.0, -8.0, -11.0, -14.0, -16.0):
+        frame = Specimen(SHAPE, seed=6, motions=[Translation(u=0.0, v=v)]).frame(1)
+        sample = tracker.update(frame)
+        assert abs(sample.v[0] - v) < 0.01
+        assert abs(sample.v[1] - v) < 0.01
+    frame = Specimen(SHAPE, seed=6, motions=[Translation(u=0.0, v=-18.0)]).frame(1)
+    with pytest.warns(DegenerateSubsetWarning, match=r"lost top .*subset out of the frame"):
+        sample = tracker.update(frame)
+    assert np.isnan(sample.v[0])
+    assert sample.status[0] & PointStatus.OUTSIDE
+    assert abs(sample.v[1] + 18.0) < 0.01
+
+
+def _stripes(shape, noise_seed, v=0.0):
+    """A texture that varies along y only (a beam seen side-on), moved by v, in noise."""
+    rng = np.random.default_rng(0)
+    rows = np.arange(shape[0], dtype=float)[:, None] - v
+    waves = zip(rng.uniform(10, 30, 6), rng.uniform(4, 20, 6), rng.uniform(0, 6, 6), strict=True)
+    profile = sum(a * np.sin(2 * np.pi * rows / p + phase) for a, p, phase in waves)
+    image = 128 + profile + np.zeros(shape)
+    return image + np.random.default_rng(noise_seed).normal(0, 1.0, shape)
+
+
+def test_a_direction_the_texture_does_not_fix_is_nan_never_walked() -> None:
+    # Along stripes the pattern says nothing about u: u is NaN with its flag, and v
+    # is the same whether measured frame by frame, in a block, or cold.
+    shape = (120, 400)
+    reference = _stripes(shape, 1)
+    frames = [_stripes(shape, 1 + k, v=0.3 * np.sin(k / 3)) for k in range(1, 25)]
+    points = [Point(f"s{x}", float(x), 60.0) for x in range(60, 360, 60)]
+    make = lambda: Tracker(reference, points, subset=32, upsample=1000)  # noqa: E731
+    live = make()
+    singles = [live.update(f) for f in frames]
+    block = make().update_many(frames)
+    cold = [make().update(f) for f in frames]
+    for name in ("u",):
+        assert np.isnan([getattr(s, name) for s in singles]).all()
+        assert np.isnan(block.u).all()
+    assert all((s.status & PointStatus.U_UNCONSTRAINED).all() for s in singles)
+    assert not any((s.status & PointStatus.V_UNCONSTRAINED).any() for s in singles)
+    v_live = np.array([s.v for s in singles])
+    v_cold = np.array([s.v for s in cold])
+    np.testing.assert_allclose(v_live, v_cold, atol=0.01)
+    np.testing.assert_allclose(block.v, v_cold, atol=0.01)
+    truth = 0.3 * np.sin(np.arange(1, 25) / 3)
+    np.testing.assert_allclose(v_live, np.broadcast_to(truth[:, None], v_live.shape), atol=0.02)
+
+
+@pytest.mark.data
+def test_photron_frame_by_frame_in_a_block_and_cold_agree(shared_data) -> None:
+    # The real beam: its texture fixes v, not u. Every valid number agrees within
+    # 0.01 px whichever way it is measured, and no |u| > 0.5 px is ever reported.
+    from rtcorr.io.sources import open_source
+
+    with open_source(shared_data / "photron_showcase" / "data_showcase.cih") as source:
+        frames = [np.asarray(source.get_frame(k).image) for k in range(len(source))]
+    points = [Point(f"p{x}", float(x), 20.0) for x in range(40, 600, 60)]
+    make = lambda: Tracker(frames[0], points, subset=32, upsample=1000)  # noqa: E731
+    live = make()
+    singles = [live.update(f) for f in frames]
+    block = make().update_many(frames)
+    cold = [make().update(f) for f in frames]
+    for name in ("u", "v"):
+        one = np.array([getattr(s, name) for s in singles])
+        fresh = np.array([getattr(s, name) for s in cold])
+        many = getattr(block, name)
+        np.testing.assert_array_equal(np.isnan(one), np.isnan(fresh))
+        np.testing.assert_array_equal(np.isnan(one), np.isnan(many))
+        np.testing.assert_allclose(one, fresh, atol=0.01, equal_nan=True)
+        np.testing.assert_allclose(one, many, atol=0.01, equal_nan=True)
+    u = np.array([s.u for s in singles])
+    assert not (np.abs(u[np.isfinite(u)]) > 0.5).any()
+    flagged = np.array([s.status & PointStatus.U_UNCONSTRAINED for s in singles]) != 0
+    np.testing.assert_array_equal(flagged, np.isnan(u))
+    assert np.isfinite([s.v for s in singles]).all()

@@ -164,13 +164,20 @@ class _Basis:
 _TAPER = {"hann": 1.0, "tukey": 0.3}
 
 
-def _taper(window: Window, n: int, shift: Any = 0.0) -> NDArray[np.float64]:
+def _taper(
+    window: Window, n: int, shift: Any = 0.0, length: Any = None
+) -> NDArray[np.float64]:
     """Window over n samples, centred (n − 1)/2 + shift px, zero outside its support.
 
     A shifted window is the same continuous function sampled at other points, so a
-    window that follows the pattern sees exactly what the reference window saw.
+    window that follows the pattern sees exactly what the reference window saw. With a
+    `length` (px, per row) below n, the window is shrunk to that support, starting
+    `shift` px after the first sample's left edge: the part of a subset that is still
+    inside the frame.
     """
-    phase = (np.arange(n) + 0.5 - np.asarray(shift, dtype=np.float64)[..., None]) / n
+    start = np.asarray(shift, dtype=np.float64)[..., None]
+    span = n if length is None else np.asarray(length, dtype=np.float64)[..., None]
+    phase = (np.arange(n) + 0.5 - start) / span
     if window is None:
         return np.ones(phase.shape)
     # Distance to the nearer edge in taper lengths: negative outside the support, where
@@ -276,15 +283,21 @@ def _windowed_spectra(
     basis: _Basis,
     shift_x: NDArray[np.float64] | None = None,
     shift_y: NDArray[np.float64] | None = None,
+    length: NDArray[np.float64] | None = None,
 ) -> tuple[ComplexArray, FloatArray]:
     """Half spectra and energies of the zero-mean, windowed subsets.
 
     With shifts, each subset's window is centred ``(shift_x, shift_y)`` px off the subset
     centre: a window that moves with the pattern, so that the windowed current subset is
     the windowed reference subset translated, and the correlation has no bias left.
+    With `length`, shaped (K, 2), each window is shrunk to ``length`` px along x and y,
+    its support starting at ``shift`` (see `_taper`): a subset at the frame's edge.
     """
     rows, cols = basis.shape
-    if shift_x is None or shift_y is None:
+    if length is not None and shift_x is not None and shift_y is not None:
+        wy = _taper(basis.window, rows, shift_y, length[:, 1]).astype(basis.dtype)
+        wx = _taper(basis.window, cols, shift_x, length[:, 0]).astype(basis.dtype)
+    elif shift_x is None or shift_y is None:
         wy, wx = basis.wy[None, :], basis.wx[None, :]
     elif rows == cols:
         both = _taper(basis.window, rows, np.concatenate([shift_y, shift_x]))

@@ -56,12 +56,14 @@ cancels in them.
 from __future__ import annotations
 
 import dataclasses
+import enum
 import warnings
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
+import scipy.fft
 from numpy.lib.stride_tricks import as_strided
 from numpy.typing import NDArray
 
@@ -78,7 +80,7 @@ from rtcorr.core.registration import (
     _windowed_spectra,
 )
 
-__all__ = ["Mode", "Sample", "SampleBlock", "Tracker"]
+__all__ = ["LOST", "Mode", "PointStatus", "Sample", "SampleBlock", "Tracker"]
 
 
 def _contraction(subset: int) -> float:
@@ -100,8 +102,72 @@ _NEWTON_STEPS = (4, 2)
 _WARM_REACH = 1.0
 _WARM_DROP = 0.1
 
+#: A direction along which more than this share of a subset's estimate follows its
+#: window rather than its pattern is not constrained by the texture (an aperture
+#: problem): that component is reported as NaN. Speckle subsets measure 0.03--0.25 at
+#: N = 32--64 and up to 0.6 at N = 16; a beam's texture along the beam, 0.77--0.91.
+_WINDOW_SHARE_LIMIT = 0.75
+#: Window shift (px) at which a subset's window share is measured.
+_SHARE_PROBE = 0.25
+#: A point whose error left after its passes is still above this (px) has not settled
+#: on a peak: it is searched for again over a wider region, then lost.
+_UNSETTLED = 0.01
+#: A wider search looks this fraction of N around the start, in every direction.
+_SEARCH_REACH = 0.5
+#: A subset at the frame's edge is measured on the part inside while that part is at
+#: least this fraction of N along each axis.
+_EDGE_LEAST = 0.5
+#: Most passes for a subset at the edge (its window is not accelerated).
+_EDGE_PASSES = 8
+
+#: Half-width (px) of the main peak of a wider search, beyond which a second peak
+#: counts, and the most that second peak may be, as a fraction of the main one.
+_PEAK_WIDTH = 3
+_SECOND_PEAK = 0.9
+#: A point searched for afresh (from its start, not from the last frame) that
+#: correlates below this is searched for again over a wider region before it is
+#: believed: a peak found from a subset that half left the pattern may be a wrong one.
+_CONFIDENT = 0.8
+
 Mode = Literal["small", "large"]
 Float = NDArray[np.float64]
+#: Cuts the current subsets (or, with a size, regions) of rows at whole-pixel centres.
+Cut = Callable[[NDArray[np.intp], NDArray[np.intp], int | None], NDArray[Any]]
+
+
+class PointStatus(enum.IntFlag):
+    """Why a point's numbers are what they are: ``Sample.status``, one per point.
+
+    Flags combine. ``OK`` (0) is a full measurement. ``EDGE`` is valid: the point was
+    measured on the part of its subset inside the frame. ``U_UNCONSTRAINED`` and
+    ``V_UNCONSTRAINED`` make that component NaN and leave the other. The others make
+    the point lost (both components NaN) for that frame.
+    """
+
+    OK = 0
+    #: The correlation is below ``min_quality``.
+    LOW_QUALITY = 1
+    #: Less than half the subset is inside the frame along an axis.
+    OUTSIDE = 2
+    #: The current subset is featureless, saturated or not finite.
+    DEGENERATE = 4
+    #: No unique peak was settled on, even after a wider search.
+    NOT_SETTLED = 8
+    #: The texture does not fix the displacement along x: u is NaN.
+    U_UNCONSTRAINED = 16
+    #: The texture does not fix the displacement along y: v is NaN.
+    V_UNCONSTRAINED = 32
+    #: Measured on the part of the subset inside the frame.
+    EDGE = 64
+
+
+#: The statuses that make a point lost for a frame.
+LOST = (
+    PointStatus.LOW_QUALITY
+    | PointStatus.OUTSIDE
+    | PointStatus.DEGENERATE
+    | (PointStatus.NOT_SETTLED)
+)
 
 
 @dataclass(frozen=True)
@@ -115,6 +181,8 @@ class _Measured:
     window: Float  # (K, 2) window shift of the last pass, beyond the reference's
     spectra: NDArray[Any]  # (K, N, N//2 + 1) spectra of the last pass
     energy: NDArray[np.floating[Any]]  # (K,)
+    stack: NDArray[Any]  # (K, N, N) the subsets of the last pass
+    status: NDArray[np.uint8]  # (K,) PointStatus
 
 
 @dataclass(frozen=True)
@@ -130,6 +198,7 @@ class _Passes:
     energy: NDArray[np.floating[Any]]  # (R,)
     peak: Float  # (R,) correlation at the maxima
     passes: int = 0
+    change: Float | None = None  # (R,) the last pass's change of the estimates
 
 
 @dataclass(frozen=True)
@@ -160,6 +229,10 @@ class Sample:
         Extension over the reference length.
     unit : {"px", "mm"}
         Unit of ``u``, ``v``, ``dx``, ``dy``, ``extension``.
+    status : ndarray of uint8, shape (K,)
+        :class:`PointStatus` flags of each point: why a component is NaN, or that the
+        point was measured on the part of its subset inside the frame. Empty for
+        samples made without a tracker.
     """
 
     frame: int
@@ -176,6 +249,7 @@ class Sample:
     extension: Float = field(default_factory=lambda: np.zeros(0))
     strain: Float = field(default_factory=lambda: np.zeros(0))
     unit: str = "px"
+    status: NDArray[np.uint8] = field(default_factory=lambda: np.zeros(0, dtype=np.uint8))
 
     def as_row(self) -> dict[str, float]:
         """Return the sample as the columns of ``results.csv`` (DESIGN.md), in order.
@@ -222,6 +296,8 @@ class SampleBlock:
         As in :class:`Sample`, one row per frame.
     unit : {"px", "mm"}
         Unit of the lengths.
+    status : ndarray of uint8, shape (M, K)
+        :class:`PointStatus` flags, one row per frame.
     """
 
     frame: NDArray[np.int64]
@@ -238,6 +314,7 @@ class SampleBlock:
     extension: Float
     strain: Float
     unit: str = "px"
+    status: NDArray[np.uint8] = field(default_factory=lambda: np.zeros((0, 0), dtype=np.uint8))
 
     def __len__(self) -> int:
         return int(self.frame.shape[0])
@@ -259,11 +336,12 @@ class SampleBlock:
             extension=self.extension[row],
             strain=self.strain[row],
             unit=self.unit,
+            status=self.status[row],
         )
 
     def join(self, later: SampleBlock) -> SampleBlock:
         """Return this block followed by `later`, a block of the same points."""
-        arrays = ("frame", "time", "u", "v", "quality", "x", "y", "dx", "dy", "extension")
+        arrays = ("frame", "time", "u", "v", "quality", "x", "y", "dx", "dy", "extension", "status")
         joined: dict[str, Any] = {
             name: np.concatenate([getattr(self, name), getattr(later, name)])
             for name in (*arrays, "strain")
@@ -439,6 +517,15 @@ class Tracker:
                 f"the reference subsets of {names_bad} are featureless, saturated or not "
                 "finite; place the points on a textured part of the image"
             )
+        # Kept for the shrunk windows of subsets at the frame's edge and the wider search.
+        self._reference_stack = reference_stack
+        self._gain = np.empty((len(self.points), 2, 2))
+        self._unconstrained = np.zeros((len(self.points), 2), dtype=bool)
+        self._share = np.zeros((len(self.points), 2))
+        self._measure_shares(np.arange(len(self.points)))
+        # Whole pixels a wider search looks around its start, as far as the frame allows.
+        room = (min(self.shape) - self.subset) // 2
+        self._reach = max(0, min(int(np.ceil(_SEARCH_REACH * self.subset)), room))
         self._last = np.zeros((len(self.points), 2))
         self._lost = np.zeros(len(self.points), dtype=bool)
         # Each point's last displacement from its reference and its quality: the start of
@@ -461,9 +548,66 @@ class Tracker:
         )
         return fits
 
-    def _cut(self, frame: NDArray[Any], centre: NDArray[np.intp]) -> NDArray[Any]:
-        """Subsets (K, N, N) centred on integer positions (x, y), in the compute dtype."""
-        n = self.subset
+    def _measure_shares(self, which: NDArray[np.intp]) -> None:
+        """How much of each reference subset's estimate follows its window, per axis.
+
+        The passes re-centre a window on the estimate; the estimate then moves by
+        ``A e`` when the window is ``e`` px off the pattern, where ``A`` (2 × 2) is
+        measured here by registering the reference subset against itself under a
+        window moved by a quarter of a pixel along x, then y. The error of a pass is
+        thus ``A`` times the error before it: for a textured subset ``A`` is small (the
+        pattern decides), for a texture that does not vary along a direction its
+        element there nears 1 (the window decides: an aperture problem). Each pass is
+        extrapolated to its fixed point with ``(I - A)^-1``, so that the answer is the
+        fixed point whatever the start (the prediction chooses where to look, never
+        what is reported), and a direction whose share exceeds
+        `_WINDOW_SHARE_LIMIT` is reported as NaN.
+        """
+        stack = self._reference_stack[which]
+        shift = self._shift[which]
+        spectra = self._spectra[which]
+        share = np.empty((len(which), 2, 2))
+        probe = _SHARE_PROBE
+        for axis in range(2):
+            moved = shift.copy()
+            moved[:, axis] += probe
+            current, _ = _windowed_spectra(stack, self._basis, moved[:, 0], moved[:, 1])
+            start = np.zeros((len(which), 2))
+            start[:, axis] = probe
+            x, y, _ = _refine_peak(spectra * current, start[:, 0], start[:, 1], self._basis)
+            share[:, 0, axis] = x / probe
+            share[:, 1, axis] = y / probe
+        diagonal = share[:, [0, 1], [0, 1]]
+        self._share[which] = diagonal
+        self._unconstrained[which] = ~(diagonal <= _WINDOW_SHARE_LIMIT)
+        self._free = np.where(self._unconstrained, 0.0, 1.0)
+        self._pinned = bool(self._unconstrained.any())
+        # The extrapolation of an unconstrained direction is bounded (at ten-fold): its
+        # component is NaN anyway, and the other must not be thrown by it.
+        bounded = share.copy()
+        bounded[:, [0, 1], [0, 1]] = np.clip(np.nan_to_num(diagonal, nan=0.9), -0.5, 0.9)
+        bounded[:, [0, 1], [1, 0]] = np.clip(np.nan_to_num(bounded[:, [0, 1], [1, 0]]), -0.3, 0.3)
+        self._gain[which] = np.linalg.inv(np.eye(2) - bounded)
+
+    def _place_clamped(
+        self, offset: NDArray[np.intp], reference: NDArray[np.intp]
+    ) -> NDArray[np.intp]:
+        """Whole-pixel offsets moved just enough that the subsets fit in the frame."""
+        half = self.subset // 2
+        low = half - reference
+        high = np.array(self.shape[::-1]) - self.subset + half - reference
+        clamped: NDArray[np.intp] = np.minimum(np.maximum(offset, low), high)
+        return clamped
+
+    def _cut(
+        self, frame: NDArray[Any], centre: NDArray[np.intp], size: int | None = None
+    ) -> NDArray[Any]:
+        """Subsets (K, N, N) centred on integer positions (x, y), in the compute dtype.
+
+        With `size`, regions of size × size around the same centres (as a subset of that
+        size would be cut), which must fit in the frame.
+        """
+        n = self.subset if size is None else size
         rows, cols = frame.shape
         # All N × N windows of the frame as a view (what sliding_window_view makes, without
         # its checks, which cost more than the cut itself for a few subsets).
@@ -511,7 +655,7 @@ class Tracker:
             )
         measured = self._measure(image)
         displacement = self._base + measured.relative
-        sample = self._sample(displacement, measured.quality, measured.lost, index, time)
+        sample = self._sample(displacement, measured.quality, measured.status, index, time)
         self._after_frame(displacement, measured)
         self._count += 1
         return sample
@@ -570,20 +714,21 @@ class Tracker:
                 )
         points = len(self.points)
 
-        def cut(rows: NDArray[np.intp], centre: NDArray[np.intp]) -> NDArray[Any]:
-            stack = np.empty((len(rows), *self._basis.shape), dtype=self.dtype)
+        def cut(rows: NDArray[np.intp], centre: NDArray[np.intp], size: int | None) -> Any:
+            side = self.subset if size is None else size
+            stack = np.empty((len(rows), side, side), dtype=self.dtype)
             frame_of = rows // points
             # Rows come in order: one cut per frame that has any.
             starts = np.flatnonzero(np.diff(frame_of, prepend=-1))
             ends = [*starts[1:], len(rows)]
             for first, last in zip(starts, ends, strict=True):
-                stack[first:last] = self._cut(images[frame_of[first]], centre[first:last])
+                stack[first:last] = self._cut(images[frame_of[first]], centre[first:last], size)
             return stack
 
         rows = count * points
         everything = np.arange(rows)
         reference = np.tile(self._centre, (count, 1))
-        stack = cut(everything, reference)
+        stack = cut(everything, reference, None)
         shift = np.tile(self._shift, (count, 1))
         basis = self._basis
         spectra, energy = _windowed_spectra(stack, basis, shift[:, 0], shift[:, 1])
@@ -602,8 +747,11 @@ class Tracker:
         )
         state = self._settle(state, cut, bad, np.full(rows, np.inf), forced=True, frames=count)
         quality = self._correlation(state.peak, state.energy, count)
-        quality = np.where(bad | ~state.inside, 0.0, quality).reshape(count, points)
-        lost = (bad | ~state.inside).reshape(count, points) | ~(quality >= self.min_quality)
+        start = np.zeros((points, 2), dtype=np.intp)
+        state, quality, status = self._finish(state, quality, bad, cut, start, frames=count)
+        quality = quality.reshape(count, points)
+        status = status.reshape(count, points)
+        lost = (status & LOST) != 0
         relative = state.estimate.reshape(count, points, 2)
         # A point the search from its fixed position loses (moved beyond its reach, or
         # a knock) may still be found from the frame before, as update() does: from
@@ -612,12 +760,12 @@ class Tracker:
         block = self._block(
             self._base + relative[:redo],
             quality[:redo],
-            lost[:redo],
+            status[:redo],
             frame_index[:redo],
             frame_time[:redo],
         )
         if redo:
-            self._after_block(relative[:redo], quality[:redo], lost[:redo], frame_index[:redo])
+            self._after_block(relative[:redo], quality[:redo], status[:redo], frame_index[:redo])
         if redo == count:
             return block
         samples = [
@@ -627,7 +775,7 @@ class Tracker:
         return block.join(self._stack(samples, frame_index[redo:], frame_time[redo:]))
 
     def _stack(self, samples: list[Sample], frame: NDArray[np.int64], time: Float) -> SampleBlock:
-        widths = {"u": 1, "v": 1, "quality": 1, "x": 1, "y": 1}
+        widths = {"u": 1, "v": 1, "quality": 1, "x": 1, "y": 1, "status": 1}
         widths |= {"dx": 0, "dy": 0, "extension": 0, "strain": 0}
         count = len(samples)
         columns: dict[str, Any] = {
@@ -642,11 +790,11 @@ class Tracker:
         self,
         displacement: Float,
         quality: Float,
-        lost: NDArray[np.bool_],
+        status: NDArray[np.uint8],
         frame: NDArray[np.int64],
         time: Float,
     ) -> SampleBlock:
-        raw, corrected, (dx, dy, extension, strain) = self._readings(displacement, lost)
+        raw, corrected, (dx, dy, extension, strain) = self._readings(displacement, status)
         return SampleBlock(
             frame=frame,
             time=time,
@@ -659,6 +807,7 @@ class Tracker:
             dy=dy,
             extension=extension,
             strain=strain,
+            status=status,
             **self._labels(),
         )
 
@@ -674,22 +823,15 @@ class Tracker:
         self,
         relative: Float,
         quality: Float,
-        lost: NDArray[np.bool_],
+        status: NDArray[np.uint8],
         frame: NDArray[np.int64],
     ) -> None:
         """Warn of the points lost in a block; carry its last frames into the next."""
+        lost = (status & LOST) != 0
         before = np.vstack([self._lost[None], lost[:-1]])
         for row in np.flatnonzero((lost & ~before).any(axis=1)):
-            details = ", ".join(
-                f"{self.points[k].name} (quality {quality[row, k]:.2f})"
-                for k in np.flatnonzero(lost[row] & ~before[row])
-            )
-            warnings.warn(
-                f"frame {int(frame[row])}: lost {details}; below min_quality "
-                f"{self.min_quality} or out of the frame, reported as NaN until found again",
-                DegenerateSubsetWarning,
-                stacklevel=3,
-            )
+            which = np.flatnonzero(lost[row] & ~before[row])
+            self._warn_lost(int(frame[row]), which, quality[row], status[row])
         previous = (
             self._prior if len(relative) == 1 else np.where(lost[-2][:, None], np.nan, relative[-2])
         )
@@ -733,20 +875,32 @@ class Tracker:
     def _place(
         self, offset: NDArray[np.intp], reference: NDArray[np.intp] | None = None
     ) -> tuple[NDArray[np.intp], NDArray[np.bool_]]:
-        """Subset centres for whole-pixel offsets, and which fit in the frame.
+        """Subset centres for whole-pixel offsets, and which fit in the frame as asked.
 
         `reference` holds the reference centre of each row (the points' own by default).
-        A subset that does not fit is cut at its reference centre instead, and flagged.
+        A subset that does not fit is moved by whole pixels until it does, and flagged:
+        it is measured on the part of it inside the frame (`_edge_settle`).
         """
         if reference is None:
             reference = self._centre
-        centre = reference + offset
-        inside = self._fits(centre)
-        placed: NDArray[np.intp] = np.where(inside[:, None], centre, reference)
+        clamped = self._place_clamped(offset, reference)
+        inside: NDArray[np.bool_] = (clamped == offset).all(axis=1)
+        placed: NDArray[np.intp] = reference + clamped
         return placed, inside
 
-    def _cross(self, spectra: NDArray[Any], frames: int) -> NDArray[Any]:
-        """Cross-power spectra of the current subsets of `frames` frames, K rows each."""
+    def _rows(self, points: NDArray[np.intp] | None, frames: int) -> NDArray[np.intp]:
+        """Return the point of each row: `points`, or every point of `frames` frames."""
+        if points is not None:
+            return points
+        return np.tile(np.arange(len(self.points)), frames)
+
+    def _cross(
+        self, spectra: NDArray[Any], frames: int, points: NDArray[np.intp] | None = None
+    ) -> NDArray[Any]:
+        """Cross-power spectra of current subsets: all points of `frames` frames, or `points`."""
+        if points is not None:
+            picked: NDArray[Any] = self._spectra[points] * spectra
+            return picked
         if frames == 1:
             cross: NDArray[Any] = self._spectra * spectra
             return cross
@@ -755,24 +909,158 @@ class Tracker:
         cross = self._spectra * spectra.reshape(frames, count, *tail)
         return cross.reshape(-1, *tail)
 
+    def _accelerate(self, before: Float, after: Float, points: NDArray[np.intp] | None) -> Float:
+        """Return the passes' fixed point, extrapolated from one pass."""
+        gain = self._gain if points is None else self._gain[points]
+        step = after - before
+        if points is None and len(before) != len(gain):
+            step = step.reshape(-1, len(gain), 2)
+            moved = np.einsum("kij,mkj->mki", gain, step).reshape(-1, 2)
+        else:
+            moved = np.einsum("kij,kj->ki", gain, step)
+        return self._pin(before + moved, points)
+
+    def _pin(self, estimate: Float, points: NDArray[np.intp] | None) -> Float:
+        """Hold the subsets still along the directions their texture does not fix.
+
+        Such a component is NaN in the results; were the subset to follow it, it would
+        walk along the texture and measure the other component on other material.
+        """
+        if not self._pinned:
+            return estimate
+        free = self._free if points is None else self._free[points]
+        if points is None and len(estimate) != len(free):
+            free = np.tile(free, (len(estimate) // len(free), 1))
+        pinned: Float = estimate * free
+        return pinned
+
     def _search(
         self, image: NDArray[Any], which: NDArray[np.intp], offset: NDArray[np.intp]
-    ) -> tuple[Float, NDArray[Any], NDArray[np.bool_], NDArray[np.bool_]]:
+    ) -> tuple[Float, NDArray[Any], NDArray[np.intp], NDArray[np.bool_]]:
         """First estimates of the points `which` from the integer correlation peak.
 
         The window is the reference's, fixed over the subset: the estimate is biased and
-        only places the window of the next pass. Returns the estimates, the subsets, and
-        which fit and which are degenerate.
+        only places the window of the next pass. Returns the estimates, the subsets, the
+        whole-pixel offsets they were cut at, and which are degenerate.
         """
         basis = self._basis
-        centre, inside = self._place(offset)
-        stack = self._cut(image, centre[which])
+        centre, _ = self._place(offset[which], self._centre[which])
+        stack = self._cut(image, centre)
+        placed = centre - self._centre[which]
         shift = self._shift[which]
         spectra, energy = _windowed_spectra(stack, basis, shift[:, 0], shift[:, 1])
         bad = _degenerate(stack, energy, basis)
         x, y, _ = _integer_peak(self._spectra[which] * spectra, basis.shape)
-        estimate: Float = np.stack([x, y], axis=1) + offset[which]
-        return estimate, stack, inside[which], bad
+        estimate: Float = self._pin(np.stack([x, y], axis=1) + placed, which)
+        return estimate, stack, placed, bad
+
+    def _wide_search(
+        self, cut: Cut, rows: NDArray[np.intp], points: NDArray[np.intp], start: NDArray[np.intp]
+    ) -> tuple[Float, NDArray[np.bool_]]:
+        """Whole-pixel estimates from a search over a region wider than the subset.
+
+        The zero-normalised correlation of each reference subset is computed at every
+        whole-pixel position of a region reaching `_SEARCH_REACH` N around the start,
+        so that the pattern is whole in the window at the true position however far it
+        jumped. A point whose best peak is not clearly above every other peak (beyond
+        the speckle's own width) is ambiguous.
+        """
+        n, reach = self.subset, self._reach
+        size = n + 2 * reach
+        reference = self._centre[points]
+        half = size // 2
+        low = np.full(2, half)
+        high = np.array(self.shape[::-1]) - size + half
+        centre = np.minimum(np.maximum(reference + start, low), high)
+        region = cut(rows, centre, size).astype(np.float64)
+        template = self._reference_stack[points].astype(np.float64)
+        template -= template.mean(axis=(1, 2), keepdims=True)
+        norm = np.sqrt(np.einsum("kij,kij->k", template, template))
+        spectrum = scipy.fft.rfft2(region) * np.conj(scipy.fft.rfft2(template, s=(size, size)))
+        span = size - n + 1
+        numerator = scipy.fft.irfft2(spectrum, s=(size, size))[:, :span, :span]
+        sums = np.zeros((len(rows), size + 1, size + 1))
+        squares = np.zeros((len(rows), size + 1, size + 1))
+        sums[:, 1:, 1:] = region.cumsum(axis=1).cumsum(axis=2)
+        squares[:, 1:, 1:] = (region * region).cumsum(axis=1).cumsum(axis=2)
+
+        def box(table: Float) -> Float:
+            boxed: Float = table[:, n:, n:] - table[:, :-n, n:] - table[:, n:, :-n]
+            boxed += table[:, :-n, :-n]
+            return boxed
+
+        box_sum = box(sums)
+        variance = np.maximum(box(squares) - box_sum * box_sum / (n * n), 0.0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            score = numerator / (norm[:, None, None] * np.sqrt(variance))
+        score = np.nan_to_num(score, nan=-1.0, posinf=-1.0, neginf=-1.0).reshape(len(rows), -1)
+        best = score.argmax(axis=1)
+        py, px = np.divmod(best, span)
+        peak = score[np.arange(len(rows)), best]
+        # The second peak, beyond the main one's neighbourhood.
+        grid_y, grid_x = np.divmod(np.arange(span * span), span)
+        # Along a direction the texture does not fix, the peak is a ridge: only the
+        # other direction tells a second peak.
+        pinned = self._unconstrained[points]
+        near = ((np.abs(grid_y[None] - py[:, None]) <= _PEAK_WIDTH) | pinned[:, 1:]) & (
+            (np.abs(grid_x[None] - px[:, None]) <= _PEAK_WIDTH) | pinned[:, :1]
+        )
+        second = np.where(near, -1.0, score).max(axis=1)
+        ambiguous = ~(second < _SECOND_PEAK * peak)
+        corner = centre - half
+        estimate: Float = (corner + np.stack([px, py], axis=1) - (reference - n // 2)).astype(
+            np.float64
+        )
+        return self._pin(estimate, points), ambiguous
+
+    def _edge_settle(
+        self, cut: Cut, rows: NDArray[np.intp], points: NDArray[np.intp], estimate: Float
+    ) -> tuple[Float, Float, NDArray[np.bool_]]:
+        """Measure subsets that leave the frame on the part of them still inside.
+
+        Both windows are shrunk to the part of the subset whose material is inside the
+        current frame, the reference's and the current's alike, so that they still
+        cover the same material: a shrunk window is the same continuous function moved
+        with the pattern, and the estimate keeps the accuracy of a whole one, with the
+        noise of a smaller subset. Returns the estimates, the qualities, and which have
+        less than `_EDGE_LEAST` of the subset left along an axis.
+        """
+        n, basis = self.subset, self._basis
+        reference = self._centre[points]
+        base = self._shift[points]
+        floor = max(0.1 / self.upsample, _FLOOR)
+        quality = np.zeros(len(rows))
+        outside = np.zeros(len(rows), dtype=bool)
+        for _ in range(_EDGE_PASSES):
+            offset = np.rint(estimate).astype(np.intp)
+            centre, _ = self._place(offset, reference)
+            placed = centre - reference
+            fraction = estimate - placed
+            start = base + fraction  # where the whole window's support would start
+            lower = np.maximum(0.0, -start)
+            length = np.minimum(float(n), n - start) - lower
+            outside = np.asarray(~(length >= _EDGE_LEAST * n).all(axis=1))
+            length = np.maximum(length, 1.0)
+            current = cut(rows, centre, None)
+            spectra, energy = _windowed_spectra(
+                current, basis, (start + lower)[:, 0], (start + lower)[:, 1], length
+            )
+            spectra = spectra.copy()  # the transform's output is reused by the next
+            shrunk = base + lower
+            own, own_energy = _windowed_spectra(
+                self._reference_stack[points], basis, shrunk[:, 0], shrunk[:, 1], length
+            )
+            x, y, peak = _refine_peak(
+                np.conj(own) * spectra, fraction[:, 0], fraction[:, 1], basis, _NEWTON_STEPS[0]
+            )
+            new_estimate: Float = self._pin(np.stack([x, y], axis=1) + placed, points)
+            change = np.abs(new_estimate - estimate).max(axis=1)
+            estimate = new_estimate
+            with np.errstate(divide="ignore", invalid="ignore"):
+                quality = np.nan_to_num(peak / np.sqrt(own_energy * energy))
+            if not np.where(outside, 0.0, change).max(initial=0.0) >= floor:
+                break
+        return estimate, np.clip(quality, -1.0, 1.0), outside
 
     def _measure(self, image: NDArray[Any]) -> _Measured:
         """Measure all points in one frame, each relative to its own reference.
@@ -792,8 +1080,8 @@ class Tracker:
             # pattern jumped further than Newton reaches. (Points without a start, lost
             # in the last frame, are searched for below.)
             prior = np.where(warm[:, None], prior, 0.0)
-            offset: NDArray[np.intp] = np.rint(prior).astype(np.intp)
-            centre, inside = self._place(offset)
+            centre, inside = self._place(np.rint(prior).astype(np.intp))
+            offset: NDArray[np.intp] = centre - self._centre
             stack = self._cut(image, centre)
             fraction: Float = prior - offset
             shift = self._shift + fraction
@@ -802,7 +1090,7 @@ class Tracker:
             x, y, peak = _refine_peak(
                 self._spectra * spectra, fraction[:, 0], fraction[:, 1], basis, _NEWTON_STEPS[0]
             )
-            estimate: Float = np.stack([x, y], axis=1) + offset
+            estimate: Float = self._accelerate(prior, np.stack([x, y], axis=1) + offset, None)
             change = np.abs(estimate - prior).max(axis=1)
             quality = self._correlation(peak, energy)
             jumped = ~(change <= _WARM_REACH) | ~(quality >= self._quality - _WARM_DROP)
@@ -818,57 +1106,162 @@ class Tracker:
             energy = self._energy
             peak = np.zeros(count)
             cold = np.arange(count)
+        start = self._start()
         if cold.size:
-            start = self._start()
-            estimate[cold], stack[cold], inside[cold], bad[cold] = self._search(image, cold, start)
-            offset[cold] = start[cold]
+            estimate[cold], stack[cold], offset[cold], bad[cold] = self._search(image, cold, start)
+            inside[cold] = True
             change[cold] = np.inf
-        settled = _Passes(estimate, offset, stack, inside, fraction, spectra, energy, peak)
-        settled = self._settle(
-            settled,
-            lambda rows, centre: self._cut(image, centre),
-            bad,
-            change,
-            forced=bool(cold.size),
+
+        def cut(rows: NDArray[np.intp], centre: NDArray[np.intp], size: int | None) -> Any:
+            return self._cut(image, centre, size)
+
+        state = _Passes(estimate, offset, stack, inside, fraction, spectra, energy, peak, 0, change)
+        state = self._settle(state, cut, bad, change, forced=bool(cold.size))
+        if state.passes or not warm.any():
+            quality = self._correlation(state.peak, state.energy)
+        searched = np.zeros(count, dtype=bool)
+        searched[cold] = True
+        state, quality, status = self._finish(
+            state, quality, bad, cut, start, frames=1, searched=searched
         )
-        estimate, offset, inside = settled.estimate, settled.offset, settled.inside
-        fraction, spectra, energy = settled.fraction, settled.spectra, settled.energy
-        if settled.passes or not warm.any():
-            quality = self._correlation(settled.peak, energy)
-        quality = np.where(bad | ~inside, 0.0, quality)
-        lost: NDArray[np.bool_] = bad | ~inside | ~(quality >= self.min_quality)
         return _Measured(
-            relative=estimate,
+            relative=state.estimate,
             quality=quality,
-            lost=lost,
-            centre=self._centre + offset,
-            window=fraction,
+            lost=(status & LOST) != 0,
+            centre=self._centre + state.offset,
+            window=state.fraction,
             # Kept for a new reference in the large mode only: the transform's output is
             # overwritten by the next frame's.
-            spectra=spectra.copy() if self.mode == "large" else spectra,
-            energy=energy,
+            spectra=state.spectra.copy() if self.mode == "large" else state.spectra,
+            energy=state.energy,
+            stack=state.stack,
+            status=status,
         )
+
+    def _finish(
+        self,
+        state: _Passes,
+        quality: Float,
+        bad: NDArray[np.bool_],
+        cut: Cut,
+        start: NDArray[np.intp],
+        *,
+        frames: int,
+        searched: NDArray[np.bool_] | None = None,
+    ) -> tuple[_Passes, Float, NDArray[np.uint8]]:
+        """Check each row's result; search again, measure at the edge, or give it up.
+
+        A row that did not settle, correlates below ``min_quality``, or was `searched`
+        for afresh and correlates below `_CONFIDENT` is searched for again over a wider
+        region (`_wide_search`) and settled from there: it keeps the better of the two
+        results, and is lost when the wider search finds no unique peak. A row whose
+        subset left the frame is measured on the part inside (`_edge_settle`). Returns
+        the passes, the qualities and the :class:`PointStatus` of each row (all rows are
+        `searched` by default).
+        """
+        points = self._rows(None, frames)
+        rho = self._contraction
+        if not (state.inside.all() and (quality >= self.min_quality).all()):
+            # The rows below overwrite the FFT's output, which the spectra may still be.
+            state = dataclasses.replace(state, spectra=state.spectra.copy())
+        change = np.zeros(len(points)) if state.change is None else state.change
+        unsettled = ~(np.nan_to_num(change, nan=np.inf) * rho <= _UNSETTLED)
+        inside = state.inside
+        doubtful = ~(quality >= self.min_quality)
+        doubtful |= (
+            ~(quality >= _CONFIDENT) if searched is None else searched & ~(quality >= _CONFIDENT)
+        )
+        retry = np.flatnonzero(~bad & inside & (unsettled | doubtful))
+        ambiguous = np.zeros(len(points), dtype=bool)
+        if retry.size and self._reach:
+            which = points[retry]
+            found, ambiguous[retry] = self._wide_search(cut, retry, which, start[which])
+            offset = np.rint(found).astype(np.intp)
+            sub = _Passes(
+                found,
+                np.full_like(offset, np.iinfo(np.intp).min // 4),  # forces the first cut
+                np.empty((retry.size, *self._basis.shape), dtype=self.dtype),
+                np.ones(retry.size, dtype=bool),
+                np.zeros((retry.size, 2)),
+                state.spectra[retry],
+                state.energy[retry],
+                np.zeros(retry.size),
+                0,
+                np.full(retry.size, np.inf),
+            )
+            sub = self._settle(
+                sub,
+                lambda local, centre, size: cut(retry[local], centre, size),
+                bad[retry],
+                np.full(retry.size, np.inf),
+                forced=True,
+                points=which,
+            )
+            again = self._correlation(sub.peak, sub.energy, points=which)
+            assert sub.change is not None  # a forced pass was made
+            # The wider search's result stands where it settled as well or better.
+            better = (
+                (~(np.nan_to_num(sub.change, nan=np.inf) * rho > _UNSETTLED))
+                & (again >= np.where(unsettled[retry], -np.inf, quality[retry]))
+                & sub.inside
+            )
+            keep = retry[better]
+            state = _replace_rows(state, keep, sub, better)
+            quality = quality.copy()
+            quality[keep] = again[better]
+            change = state.change if state.change is not None else change
+            unsettled = ~(np.nan_to_num(change, nan=np.inf) * rho <= _UNSETTLED)
+            inside = state.inside
+        status = np.zeros(len(points), dtype=np.uint8)
+        edge = np.flatnonzero(~inside & ~bad)
+        if edge.size:
+            estimate, edge_quality, outside = self._edge_settle(
+                cut, edge, points[edge], state.estimate[edge]
+            )
+            state.estimate[edge] = estimate
+            quality = quality.copy()
+            quality[edge] = edge_quality
+            unsettled[edge] = False
+            status[edge] |= np.where(outside, PointStatus.OUTSIDE, PointStatus.EDGE).astype(
+                np.uint8
+            )
+        status[bad] |= np.uint8(PointStatus.DEGENERATE)
+        status[(unsettled | ambiguous) & ~bad & inside] |= np.uint8(PointStatus.NOT_SETTLED)
+        quality = np.where(bad, 0.0, quality)
+        status[~(quality >= self.min_quality) & ~bad] |= np.uint8(PointStatus.LOW_QUALITY)
+        unconstrained = self._unconstrained[points]
+        status[unconstrained[:, 0]] |= np.uint8(PointStatus.U_UNCONSTRAINED)
+        status[unconstrained[:, 1]] |= np.uint8(PointStatus.V_UNCONSTRAINED)
+        return state, quality, status
 
     def _settle(
         self,
         state: _Passes,
-        cut: Callable[[NDArray[np.intp], NDArray[np.intp]], NDArray[Any]],
+        cut: Cut,
         bad: NDArray[np.bool_],
         change: Float,
         *,
         forced: bool,
         frames: int = 1,
+        points: NDArray[np.intp] | None = None,
     ) -> _Passes:
         """Re-centre subsets on their estimates until the error left is below 1/(10 κ).
 
-        Rows are the points of `frames` consecutive frames; `cut(rows, centres)` cuts the
-        current subsets of those rows. `forced`: make one pass whatever the last change
-        (the estimates come from the integer peak).
+        Rows are the points of `frames` consecutive frames, or the `points` given;
+        `cut(rows, centres)` cuts the current subsets of those rows. `forced`: make one
+        pass whatever the last change (the estimates come from the integer peak). Each
+        pass is extrapolated to the fixed point of the passes (`_accelerate`), except
+        for subsets at the edge, whose windows are shrunk later (`_edge_settle`).
         """
         basis = self._basis
         floor = max(0.1 / self.upsample, _FLOOR)
-        reference = self._centre if frames == 1 else np.tile(self._centre, (frames, 1))
-        base_shift = self._shift if frames == 1 else np.tile(self._shift, (frames, 1))
+        if points is not None:
+            reference, base_shift = self._centre[points], self._shift[points]
+        elif frames == 1:
+            reference, base_shift = self._centre, self._shift
+        else:
+            reference = np.tile(self._centre, (frames, 1))
+            base_shift = np.tile(self._shift, (frames, 1))
         estimate, offset, stack, inside = state.estimate, state.offset, state.stack, state.inside
         fraction, spectra, energy, peak = state.fraction, state.spectra, state.energy, state.peak
         passes = 0
@@ -881,31 +1274,44 @@ class Tracker:
             new_offset = np.rint(estimate).astype(np.intp)
             moved = np.flatnonzero((new_offset != offset).any(axis=1))
             if moved.size:
-                offset = new_offset
-                centre, now_inside = self._place(offset, reference)
-                inside = inside & now_inside
-                stack[moved] = cut(moved, centre[moved])
+                centre, now_inside = self._place(new_offset[moved], reference[moved])
+                offset = offset.copy()
+                offset[moved] = centre - reference[moved]
+                inside = inside.copy()
+                inside[moved] = now_inside
+                stack[moved] = cut(moved, centre, None)
             fraction = estimate - offset
             shift = base_shift + fraction
             spectra, energy = _windowed_spectra(stack, basis, shift[:, 0], shift[:, 1])
             x, y, peak = _refine_peak(
-                self._cross(spectra, frames),
+                self._cross(spectra, frames, points),
                 fraction[:, 0],
                 fraction[:, 1],
                 basis,
                 _NEWTON_STEPS[0 if forced else 1],
             )
-            new_estimate: Float = np.stack([x, y], axis=1) + offset
+            found: Float = np.stack([x, y], axis=1) + offset
+            new_estimate = self._accelerate(estimate, found, points)
+            new_estimate = np.where(inside[:, None], new_estimate, self._pin(found, points))
             change = np.abs(new_estimate - estimate).max(axis=1)
             estimate = new_estimate
             forced = False
             passes += 1
-        return _Passes(estimate, offset, stack, inside, fraction, spectra, energy, peak, passes)
+        return _Passes(
+            estimate, offset, stack, inside, fraction, spectra, energy, peak, passes, change
+        )
 
     def _correlation(
-        self, peak: Float, energy: NDArray[np.floating[Any]], frames: int = 1
+        self,
+        peak: Float,
+        energy: NDArray[np.floating[Any]],
+        frames: int = 1,
+        points: NDArray[np.intp] | None = None,
     ) -> Float:
-        reference = self._energy if frames == 1 else np.tile(self._energy, frames)
+        if points is not None:
+            reference = self._energy[points]
+        else:
+            reference = self._energy if frames == 1 else np.tile(self._energy, frames)
         with np.errstate(divide="ignore", invalid="ignore"):
             quality: Float = peak / np.sqrt(reference * energy)
         quality[~np.isfinite(quality)] = 0.0
@@ -913,20 +1319,24 @@ class Tracker:
         np.maximum(quality, -1.0, out=quality)
         return quality
 
+    def _warn_lost(
+        self, frame: int, which: NDArray[np.intp], quality: Float, status: NDArray[np.uint8]
+    ) -> None:
+        details = ", ".join(
+            f"{self.points[k].name} (quality {quality[k]:.2f}, {_reason(int(status[k]))})"
+            for k in which
+        )
+        warnings.warn(
+            f"frame {frame}: lost {details}; reported as NaN until found again",
+            DegenerateSubsetWarning,
+            stacklevel=4,
+        )
+
     def _after_frame(self, displacement: Float, measured: _Measured) -> None:
         lost, quality = measured.lost, measured.quality
         newly_lost = lost & ~self._lost
         if newly_lost.any():
-            details = ", ".join(
-                f"{self.points[k].name} (quality {quality[k]:.2f})"
-                for k in np.flatnonzero(newly_lost)
-            )
-            warnings.warn(
-                f"frame {self._count}: lost {details}; below min_quality {self.min_quality} "
-                "or out of the frame, reported as NaN until found again",
-                DegenerateSubsetWarning,
-                stacklevel=3,
-            )
+            self._warn_lost(self._count, np.flatnonzero(newly_lost), quality, measured.status)
         self._lost = lost
         self._velocity = np.where(np.isfinite(self._prior), measured.relative - self._prior, 0.0)
         self._velocity[lost] = 0.0
@@ -934,7 +1344,9 @@ class Tracker:
         self._quality = np.where(lost, 1.0, quality)
         if self.mode == "large":
             self._last = np.where(lost[:, None], self._last, displacement)
-            weak = np.flatnonzero(~lost & (quality < self.rereference_below))
+            # A subset at the edge keeps its whole reference.
+            edge = (measured.status & PointStatus.EDGE) != 0
+            weak = np.flatnonzero(~lost & ~edge & (quality < self.rereference_below))
             if weak.size:
                 self._rereference(weak, displacement, measured)
 
@@ -950,24 +1362,28 @@ class Tracker:
         self._energy[which] = measured.energy[which]
         self._shift[which] += measured.window[which]
         self._centre[which] = measured.centre[which]
+        self._reference_stack[which] = measured.stack[which]
+        self._measure_shares(which)
         self._base[which] = displacement[which]
         self._prior[which] = 0.0
         self._velocity[which] = 0.0
         self._quality[which] = 1.0
 
     def _readings(
-        self, displacement: Float, lost: NDArray[np.bool_]
+        self, displacement: Float, status: NDArray[np.uint8]
     ) -> tuple[Float, Float, tuple[Float, Float, Float, Float]]:
         """Displacements on the 1/κ grid and extensometer readings of M frames.
 
-        `displacement` is (M, K, 2) and `lost` (M, K). Returns the raw displacements in
-        px, the reported ones (corrected by the reference point, in the output unit)
-        and ``dx, dy, extension, strain``, each (M, E).
+        `displacement` is (M, K, 2) and `status` (M, K). Returns the raw displacements in
+        px (NaN where lost, or along a direction the texture does not fix), the reported
+        ones (corrected by the reference point, in the output unit) and ``dx, dy,
+        extension, strain``, each (M, E).
         """
+        along_x = status & (LOST | PointStatus.U_UNCONSTRAINED)
+        along_y = status & (LOST | PointStatus.V_UNCONSTRAINED)
+        missing = np.stack([along_x, along_y], axis=-1) != 0
         # Reported on the 1/κ grid that the user asked for (thesis eq. 3.13).
-        raw = np.where(
-            lost[..., None], np.nan, np.round(displacement * self.upsample) / self.upsample
-        )
+        raw = np.where(missing, np.nan, np.round(displacement * self.upsample) / self.upsample)
         corrected = raw
         if self._reference_index is not None:
             corrected = raw - raw[:, self._reference_index, None]
@@ -998,11 +1414,13 @@ class Tracker:
         self,
         displacement: Float,
         quality: Float,
-        lost: NDArray[np.bool_],
+        status: NDArray[np.uint8],
         index: int | None,
         time: float | None,
     ) -> Sample:
-        raw, corrected, (dx, dy, extension, strain) = self._readings(displacement[None], lost[None])
+        raw, corrected, (dx, dy, extension, strain) = self._readings(
+            displacement[None], status[None]
+        )
         return Sample(
             frame=self._count if index is None else int(index),
             time=float("nan") if time is None else float(time),
@@ -1018,4 +1436,33 @@ class Tracker:
             extension=extension[0],
             strain=strain[0],
             unit="px" if self.scale is None else "mm",
+            status=status,
         )
+
+
+def _reason(status: int) -> str:
+    """Words for the flags of a lost point."""
+    words = {
+        PointStatus.LOW_QUALITY: "correlation below min_quality",
+        PointStatus.OUTSIDE: "subset out of the frame",
+        PointStatus.DEGENERATE: "featureless, saturated or not finite",
+        PointStatus.NOT_SETTLED: "no unique peak settled on",
+    }
+    return "; ".join(text for flag, text in words.items() if status & flag) or "lost"
+
+
+def _replace_rows(
+    state: _Passes, rows: NDArray[np.intp], sub: _Passes, chosen: NDArray[np.bool_]
+) -> _Passes:
+    """`state` with its `rows` replaced by the `chosen` rows of `sub`."""
+    if not rows.size:
+        return state
+    fields: dict[str, Any] = {}
+    for name in ("estimate", "offset", "stack", "inside", "fraction", "spectra", "energy", "peak"):
+        values = getattr(state, name).copy()
+        values[rows] = getattr(sub, name)[chosen]
+        fields[name] = values
+    change = np.zeros(len(state.estimate)) if state.change is None else state.change.copy()
+    assert sub.change is not None
+    change[rows] = sub.change[chosen]
+    return dataclasses.replace(state, change=change, **fields)
