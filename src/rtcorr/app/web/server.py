@@ -47,20 +47,31 @@ from collections.abc import Awaitable, Callable, Iterable, MutableMapping
 from http.cookies import SimpleCookie
 from importlib import resources
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 from urllib.parse import parse_qs, parse_qsl, urlencode
 
 try:
-    from fastapi import FastAPI, Request, WebSocket, WebSocketDisconnect
+    from fastapi import FastAPI, Query, Request, WebSocket, WebSocketDisconnect
+    from fastapi.concurrency import run_in_threadpool
+    from fastapi.exceptions import RequestValidationError
     from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse, Response
     from fastapi.staticfiles import StaticFiles
-    from pydantic import BaseModel, Field
+    from pydantic import BaseModel, ConfigDict, Field
 except ImportError as error:  # pragma: no cover - depends on the environment
     raise ImportError(
         "rtcorr gui needs FastAPI and uvicorn: install the 'web' extra, pip install 'rtcorr[web]'"
     ) from error
 
-from rtcorr.app.web.controller import Controller, GuiError, InvalidRequestError, View
+from rtcorr.app.web import limits
+from rtcorr.app.web.controller import (
+    MAX_RATE,
+    PROJECT_PATTERN,
+    Controller,
+    GuiError,
+    InvalidRequestError,
+    View,
+)
+from rtcorr.app.web.limits import BodyLimit, MessageError, problems, read_message
 from rtcorr.app.web.security import (
     SiteGuard,
     allowed_hosts,
@@ -69,6 +80,15 @@ from rtcorr.app.web.security import (
     new_token,
 )
 from rtcorr.core.errors import RtcorrError
+from rtcorr.io.config import (
+    MAX_NAME,
+    MAX_PER_MM,
+    MAX_SUBSET,
+    MAX_UPSAMPLE,
+    MIN_PER_MM,
+    MIN_SUBSET,
+    NAME_PATTERN,
+)
 
 __all__ = [
     "COOKIE",
@@ -100,52 +120,68 @@ App = Callable[[Scope, Receive, Send], Awaitable[None]]
 
 
 # -- request bodies -------------------------------------------------------------------
+#
+# Strict: a number is a JSON number ("320" and true are refused), a flag a JSON boolean,
+# unknown fields are refused, and every number is finite and within the limits of the
+# configuration (rtcorr.io.config), the same limits as a TOML file and the command line.
 
 
-class XY(BaseModel):
+class _Body(BaseModel):
+    model_config = ConfigDict(strict=True, extra="forbid")
+
+
+#: A position, px: finite (where in the frame is the controller's check).
+Px = Annotated[float, Field(allow_inf_nan=False, ge=-1e9, le=1e9)]
+#: A point's or extensometer's name (NAME_PATTERN, as in a config file).
+Name = Annotated[str, Field(pattern=NAME_PATTERN, max_length=MAX_NAME)]
+#: A point's id, as the API gives it (``pt1``...).
+Id = Annotated[str, Field(min_length=1, max_length=64)]
+
+
+class XY(_Body):
     """A position on the frame, px (x: column, y: row)."""
 
-    x: float
-    y: float
+    x: Px
+    y: Px
 
 
-class PointIn(BaseModel):
+class PointIn(_Body):
     """A point to place."""
 
-    x: float = Field(description="Column, px.")
-    y: float = Field(description="Row, px.")
-    name: str | None = Field(None, description="Its name in results.csv; p1, p2... by default.")
+    x: Px = Field(description="Column, px.")
+    y: Px = Field(description="Row, px.")
+    name: Name | None = Field(None, description="Its name in results.csv; p1, p2... by default.")
 
 
-class PointPatch(BaseModel):
-    """Changes to a point; what is left out is kept."""
+class PointPatch(_Body):
+    """Changes to a point; what is left out (or null) is kept."""
 
-    name: str | None = None
-    x: float | None = None
-    y: float | None = None
+    name: Name | None = None
+    x: Px | None = None
+    y: Px | None = None
 
 
-class ExtensometerIn(BaseModel):
+class ExtensometerIn(_Body):
     """An extensometer to place: each end a point id, or a position for a new point."""
 
-    a: str | XY
-    b: str | XY
-    name: str | None = Field(None, description="e1, e2... by default.")
+    a: Id | XY
+    b: Id | XY
+    name: Name | None = Field(None, description="e1, e2... by default.")
 
 
-class ExtensometerPatch(BaseModel):
+class ExtensometerPatch(_Body):
     """A new name for an extensometer."""
 
-    name: str
+    name: Name
 
 
-class ReferenceIn(BaseModel):
+class ReferenceIn(_Body):
     """The point on a stationary background, or null for none."""
 
-    point: str | None
+    point: Id | None
 
 
-class ScaleIn(BaseModel):
+class ScaleIn(_Body):
     """The scale: two points and their known distance (thesis "Get scale"), or px/mm as is.
 
     Give ``a``, ``b`` and ``length_mm``, or ``px_per_mm``; give nothing to remove it.
@@ -153,25 +189,56 @@ class ScaleIn(BaseModel):
 
     a: XY | None = None
     b: XY | None = None
-    length_mm: float | None = None
-    px_per_mm: float | None = None
+    length_mm: Annotated[float, Field(allow_inf_nan=False, gt=0, le=1e9)] | None = None
+    px_per_mm: Annotated[float, Field(ge=MIN_PER_MM, le=MAX_PER_MM)] | None = None
 
 
-class SettingsPatch(BaseModel):
+class SettingsPatch(_Body):
     """Settings to change; what is left out is kept. ``rate: null`` measures every frame."""
 
-    subset: int | None = Field(None, description="N, px (≥ 8).")
-    upsample: int | None = Field(None, description="κ (≥ 1): results on a 1/κ px grid.")
-    mode: Literal["small", "large"] | None = None
-    rate: float | None = Field(None, description="Sampling rate, Hz; null: every frame.")
-    save_frames: bool | None = None
-    project: str | None = None
+    subset: Annotated[int, Field(ge=MIN_SUBSET, le=MAX_SUBSET, description="N, px.")] = None  # type: ignore[assignment]
+    upsample: Annotated[
+        int, Field(ge=1, le=MAX_UPSAMPLE, description="κ: results on a 1/κ px grid.")
+    ] = None  # type: ignore[assignment]
+    mode: Literal["small", "large"] = None  # type: ignore[assignment]
+    rate: Annotated[float, Field(gt=0, le=MAX_RATE, description="Sampling rate, Hz.")] | None = (
+        Field(None, description="Sampling rate, Hz; null: every frame.")
+    )
+    save_frames: bool = None  # type: ignore[assignment]
+    project: Annotated[str, Field(pattern=PROJECT_PATTERN, max_length=64)] = None  # type: ignore[assignment]
 
 
-class FocusIn(BaseModel):
+class FocusIn(_Body):
     """The focus meter's region [x0, y0, x1, y1] px, or null for the whole frame."""
 
-    roi: list[float] | None
+    roi: Annotated[list[Px], Field(min_length=4, max_length=4)] | None
+
+
+class Problem(BaseModel):
+    """A refusal: what was wrong, as text, or the list of a request's problems.
+
+    The list (``loc``, ``msg``, ``type``, ``input`` shortened) is for a request that does not
+    fit its schema.
+    """
+
+    detail: str | list[dict[str, Any]]
+
+
+def _problem(description: str) -> dict[str, Any]:
+    return {"model": Problem, "description": description}
+
+
+#: What any route may answer besides its own: documented on every route.
+_REFUSALS: dict[int | str, dict[str, Any]] = {
+    400: _problem("A Host the server does not serve, or a malformed request."),
+    401: _problem("Without the token (when the server has one)."),
+    403: _problem("A request from another site's page (Origin)."),
+    413: _problem("A request body over the limit (1 MiB; 4 MiB for a config)."),
+    415: _problem("A body that is not JSON (TOML for PUT /api/config)."),
+    422: _problem("A value that is not valid."),
+}
+_NOT_FOUND = {404: _problem("An unknown id, measurement or file.")}
+_CONFLICT = {409: _problem("The state forbids it now: measuring, or not measuring.")}
 
 
 # -- the token guard ------------------------------------------------------------------
@@ -240,7 +307,6 @@ class TokenGuard:
         if not (from_query and scope["type"] == "http"):
             await self.app(scope, receive, send)
             return
-
         # Behind a TLS proxy, uvicorn takes the scheme from its X-Forwarded-Proto.
         secure = "; Secure" if scope.get("scheme") == "https" else ""
         cookie = (f"{COOKIE}={self.token}; Path=/; HttpOnly; SameSite=Strict{secure}").encode()
@@ -337,15 +403,21 @@ def create_app(
             "its samples and download its files. The page uses this API and the "
             "WebSocket /ws only (see docs/gui.md)."
         ),
+        responses=_REFUSALS,
     )
 
     @app.exception_handler(GuiError)
     async def refused(request: Request, error: GuiError) -> JSONResponse:
-        return JSONResponse({"detail": str(error)}, status_code=error.status)
+        return JSONResponse({"detail": _detail(error)}, status_code=error.status)
 
     @app.exception_handler(RtcorrError)
     async def invalid(request: Request, error: RtcorrError) -> JSONResponse:
-        return JSONResponse({"detail": str(error)}, status_code=422)
+        return JSONResponse({"detail": _detail(error)}, status_code=422)
+
+    @app.exception_handler(RequestValidationError)
+    async def unfit(request: Request, error: RequestValidationError) -> JSONResponse:
+        # FastAPI's own answer echoes the whole input (a 100 MB name, a 100 MB answer).
+        return JSONResponse({"detail": problems(error.errors())}, status_code=422)
 
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
 
@@ -358,25 +430,42 @@ def create_app(
         return FileResponse(_plotly_js(), media_type="text/javascript")
 
     # -- state and source
+    #
+    # Routes that call the controller are plain functions: FastAPI runs them in its thread
+    # pool, so that a slow one (a large config, a frame's focus) never holds up the event
+    # loop, which serves every page's WebSocket.
 
     @app.get("/api/state", tags=["state"])
-    async def get_state() -> dict[str, Any]:
+    def get_state() -> dict[str, Any]:
         """Get the whole set-up: settings, gauges, reference, scale, source, measurement."""
         return controller.state()
 
     @app.get("/api/source", tags=["state"])
-    async def get_source() -> dict[str, Any]:
+    def get_source() -> dict[str, Any]:
         """Get the source and the camera status: model, exposure, frame rate, chip temperature."""
         return controller.source_info()
 
-    @app.get("/api/preview", tags=["state"], response_class=Response)
+    @app.get(
+        "/api/preview",
+        tags=["state"],
+        response_class=Response,
+        responses={
+            200: {
+                "content": {
+                    "application/octet-stream": {"schema": {"type": "string", "format": "binary"}}
+                },
+                "description": "The preview message.",
+            },
+            503: _problem("No frame yet."),
+        },
+    )
     async def get_preview(
-        x0: float = 0,
-        y0: float = 0,
-        x1: float = 1e9,
-        y1: float = 1e9,
-        width: int = 960,
-        height: int = 720,
+        x0: Annotated[float, Query(allow_inf_nan=False, ge=-1e9, le=1e9)] = 0,
+        y0: Annotated[float, Query(allow_inf_nan=False, ge=-1e9, le=1e9)] = 0,
+        x1: Annotated[float, Query(allow_inf_nan=False, ge=-1e9, le=1e9)] = 1e9,
+        y1: Annotated[float, Query(allow_inf_nan=False, ge=-1e9, le=1e9)] = 1e9,
+        width: Annotated[int, Query(ge=1, le=16384)] = 960,
+        height: Annotated[int, Query(ge=1, le=16384)] = 720,
     ) -> Response:
         """Get the live frame as the WebSocket sends it: a 28-byte header, then 8-bit pixels."""
         data = await asyncio.to_thread(controller.preview, View(x0, y0, x1, y1, width, height))
@@ -387,26 +476,30 @@ def create_app(
     # -- points
 
     @app.get("/api/points", tags=["gauges"])
-    async def list_points() -> list[dict[str, Any]]:
+    def list_points() -> list[dict[str, Any]]:
         """List the points: id, name, x, y (px)."""
         return controller.points()
 
-    @app.post("/api/points", tags=["gauges"], status_code=201)
-    async def add_point(body: PointIn) -> dict[str, Any]:
+    @app.post("/api/points", tags=["gauges"], status_code=201, responses=_CONFLICT)
+    def add_point(body: PointIn) -> dict[str, Any]:
         """Place a tracked point; its N × N subset must fit in the frame."""
         return controller.add_point(body.x, body.y, body.name)
 
-    @app.patch("/api/points/{point_id}", tags=["gauges"])
-    async def update_point(point_id: str, body: PointPatch) -> dict[str, Any]:
+    @app.patch("/api/points/{point_id}", tags=["gauges"], responses=_NOT_FOUND | _CONFLICT)
+    def update_point(point_id: str, body: PointPatch) -> dict[str, Any]:
         """Rename or move a point."""
         return controller.update_point(point_id, name=body.name, x=body.x, y=body.y)
 
-    @app.delete("/api/points/{point_id}", tags=["gauges"])
-    async def delete_point(point_id: str) -> dict[str, Any]:
+    @app.delete("/api/points/{point_id}", tags=["gauges"], responses=_NOT_FOUND | _CONFLICT)
+    def delete_point(point_id: str) -> dict[str, Any]:
         """Delete a point and the extensometers that end at it; says which went."""
         return controller.delete_point(point_id)
 
-    @app.get("/api/points/{point_id}/quality", tags=["set-up"])
+    @app.get(
+        "/api/points/{point_id}/quality",
+        tags=["set-up"],
+        responses=_NOT_FOUND | _CONFLICT | {503: _problem("No frame yet.")},
+    )
     async def point_quality(point_id: str) -> dict[str, Any]:
         """Assess the pattern of the point's subset: MIG, entropy, uniqueness, noise floor."""
         return await asyncio.to_thread(controller.quality, point_id)
@@ -414,33 +507,35 @@ def create_app(
     # -- extensometers
 
     @app.get("/api/extensometers", tags=["gauges"])
-    async def list_extensometers() -> list[dict[str, Any]]:
+    def list_extensometers() -> list[dict[str, Any]]:
         """List the extensometers: id, name, a, b (point ids), length_px."""
         return controller.extensometers()
 
-    @app.post("/api/extensometers", tags=["gauges"], status_code=201)
-    async def add_extensometer(body: ExtensometerIn) -> dict[str, Any]:
+    @app.post(
+        "/api/extensometers", tags=["gauges"], status_code=201, responses=_NOT_FOUND | _CONFLICT
+    )
+    def add_extensometer(body: ExtensometerIn) -> dict[str, Any]:
         """Place an extensometer between two points (ids, or positions for new points)."""
         ends = [e if isinstance(e, str) else (e.x, e.y) for e in (body.a, body.b)]
         return controller.add_extensometer(ends[0], ends[1], body.name)
 
-    @app.patch("/api/extensometers/{gauge_id}", tags=["gauges"])
-    async def update_extensometer(gauge_id: str, body: ExtensometerPatch) -> dict[str, Any]:
+    @app.patch("/api/extensometers/{gauge_id}", tags=["gauges"], responses=_NOT_FOUND | _CONFLICT)
+    def update_extensometer(gauge_id: str, body: ExtensometerPatch) -> dict[str, Any]:
         """Rename an extensometer."""
         return controller.update_extensometer(gauge_id, name=body.name)
 
-    @app.delete("/api/extensometers/{gauge_id}", tags=["gauges"])
-    async def delete_extensometer(gauge_id: str) -> dict[str, Any]:
+    @app.delete("/api/extensometers/{gauge_id}", tags=["gauges"], responses=_NOT_FOUND | _CONFLICT)
+    def delete_extensometer(gauge_id: str) -> dict[str, Any]:
         """Delete an extensometer; its points stay."""
         return controller.delete_extensometer(gauge_id)
 
-    @app.put("/api/reference", tags=["gauges"])
-    async def set_reference(body: ReferenceIn) -> dict[str, Any]:
+    @app.put("/api/reference", tags=["gauges"], responses=_NOT_FOUND | _CONFLICT)
+    def set_reference(body: ReferenceIn) -> dict[str, Any]:
         """Mark a point as the stationary reference (its motion is subtracted), or none."""
         return controller.set_reference(body.point)
 
-    @app.put("/api/scale", tags=["gauges"])
-    async def set_scale(body: ScaleIn) -> dict[str, Any]:
+    @app.put("/api/scale", tags=["gauges"], responses=_CONFLICT)
+    def set_scale(body: ScaleIn) -> dict[str, Any]:
         """Set the scale from two points and their distance in mm, or as px/mm; or remove it."""
         return controller.set_scale(
             px_per_mm=body.px_per_mm,
@@ -452,12 +547,12 @@ def create_app(
     # -- settings and config
 
     @app.get("/api/settings", tags=["settings"])
-    async def get_settings() -> dict[str, Any]:
+    def get_settings() -> dict[str, Any]:
         """N, κ, mode, sampling rate (null: every frame), saving frames, project."""
         return controller.settings.as_dict()
 
-    @app.patch("/api/settings", tags=["settings"])
-    async def update_settings(body: SettingsPatch) -> dict[str, Any]:
+    @app.patch("/api/settings", tags=["settings"], responses=_CONFLICT)
+    def update_settings(body: SettingsPatch) -> dict[str, Any]:
         """Change some settings; a new N must fit every point."""
         changes = {name: getattr(body, name) for name in body.model_fields_set}
         for name in ("subset", "upsample", "mode", "save_frames", "project"):
@@ -465,8 +560,18 @@ def create_app(
                 raise InvalidRequestError(f"{name} cannot be null")
         return controller.update_settings(**changes)
 
-    @app.get("/api/config", tags=["settings"], response_class=PlainTextResponse)
-    async def get_config(download: bool = False) -> PlainTextResponse:
+    @app.get(
+        "/api/config",
+        tags=["settings"],
+        response_class=PlainTextResponse,
+        responses={
+            200: {
+                "content": {"application/toml": {"schema": {"type": "string"}}},
+                "description": "The config, TOML.",
+            }
+        },
+    )
+    def get_config(download: bool = False) -> PlainTextResponse:
         """Get the set-up as the TOML config of DESIGN.md, which `rtcorr measure --config` reads."""
         headers = {"Content-Disposition": 'attachment; filename="rtcorr.toml"'} if download else {}
         return PlainTextResponse(
@@ -476,6 +581,7 @@ def create_app(
     @app.put(
         "/api/config",
         tags=["settings"],
+        responses=_CONFLICT,
         openapi_extra={
             "requestBody": {
                 "required": True,
@@ -485,12 +591,13 @@ def create_app(
     )
     async def put_config(request: Request) -> dict[str, Any]:
         """Load a TOML config: replaces points, extensometers, scale, N, κ and mode."""
-        raw = await request.body()
+        raw = await request.body()  # at most limits.MAX_CONFIG_BODY (BodyLimit)
         try:
             text = raw.decode("utf-8")
         except UnicodeDecodeError:
             raise InvalidRequestError("the config must be UTF-8 TOML text") from None
-        return controller.load_toml(text)
+        # Parsing and checking 1,000 points takes a while: not on the event loop.
+        return await run_in_threadpool(controller.load_toml, text)
 
     # -- set-up aids
 
@@ -499,45 +606,81 @@ def create_app(
         """Read the focus meter: mean intensity gradient of the frame or region (eq. 6.1)."""
         return await asyncio.to_thread(controller.focus)
 
-    @app.put("/api/focus", tags=["set-up"])
-    async def set_focus(body: FocusIn) -> dict[str, Any]:
+    @app.put("/api/focus", tags=["set-up"], responses={503: _problem("No frame yet.")})
+    def set_focus(body: FocusIn) -> dict[str, Any]:
         """Measure the focus on a region [x0, y0, x1, y1] px, or on the whole frame (null)."""
         controller.set_focus_region(body.roi)
-        return await asyncio.to_thread(controller.focus, refresh=True)
+        return controller.focus(refresh=True)
 
     # -- measurement
 
     @app.get("/api/measurement", tags=["measurement"])
-    async def get_measurement() -> dict[str, Any]:
+    def get_measurement() -> dict[str, Any]:
         """Get the current or last measurement: state, frames, rate, dropped, lag, folder."""
         return controller.measurement_status()
 
-    @app.post("/api/measurement/start", tags=["measurement"], status_code=201)
+    @app.post(
+        "/api/measurement/start",
+        tags=["measurement"],
+        status_code=201,
+        responses=_CONFLICT | {503: _problem("No frame yet.")},
+    )
     async def start() -> dict[str, Any]:
         """START: measure the live frames into a new folder of the project."""
         return await asyncio.to_thread(controller.start_measurement)
 
-    @app.post("/api/measurement/stop", tags=["measurement"])
-    async def stop() -> dict[str, Any]:
-        """STOP: end the measurement; its folder is complete when this answers."""
-        return await asyncio.to_thread(controller.stop_measurement)
+    @app.post(
+        "/api/measurement/stop",
+        tags=["measurement"],
+        responses=_CONFLICT
+        | {
+            200: {"description": "Stopped: its folder is complete (`status` says how it ended)."},
+            202: {"description": "Stopped, its folder still being closed (`state` closing)."},
+        },
+    )
+    async def stop() -> JSONResponse:
+        """STOP: end the measurement; 200 once its folder is complete, 202 while it closes.
+
+        A measurement stopped at once after START still has its first frame measured.
+        """
+        status = await asyncio.to_thread(controller.stop_measurement)
+        return JSONResponse(status, status_code=200 if status["state"] == "idle" else 202)
 
     @app.get("/api/measurement/samples", tags=["measurement"])
-    async def get_samples(since: int = 0, most: int = 300) -> dict[str, Any]:
-        """Get the samples after the first `since`, thinned to `most` (the live plots' data)."""
-        if most < 1:
-            raise InvalidRequestError(f"most must be at least 1, got {most}")
-        return controller.samples(since, most=most)
+    def get_samples(
+        since: Annotated[int, Query(ge=0, le=2**53)] = 0,
+        most: Annotated[int, Query(ge=1, le=limits.HISTORY_VALUES)] = 300,
+    ) -> dict[str, Any]:
+        """Get the samples after the first `since`, thinned to `most` (the live plots' data).
+
+        Fewer when there are many gauges: at most `HISTORY_VALUES` numbers in all.
+        """
+        return controller.samples(since, most=most, values=limits.HISTORY_VALUES)
 
     # -- results
 
     @app.get("/api/measurements", tags=["results"])
-    async def list_measurements() -> list[dict[str, Any]]:
+    def list_measurements() -> list[dict[str, Any]]:
         """List the project's measurements, newest first."""
         return controller.measurements()
 
-    @app.get("/api/measurements/{name}/{file}", tags=["results"], response_model=None)
-    async def measurement_file(name: str, file: str) -> Response:
+    @app.get(
+        "/api/measurements/{name}/{file}",
+        tags=["results"],
+        response_model=None,
+        responses=_NOT_FOUND
+        | {
+            200: {
+                "content": {
+                    "text/csv": {"schema": {"type": "string"}},
+                    "application/json": {"schema": {"type": "object"}},
+                    "application/toml": {"schema": {"type": "string"}},
+                },
+                "description": "results.csv, meta.json or config.toml.",
+            }
+        },
+    )
+    def measurement_file(name: str, file: str) -> Response:
         """Download results.csv, meta.json or config.toml of a measurement."""
         found = controller.measurement_file(name, file)
         disposition = {"Content-Disposition": f'attachment; filename="{name}_{file}"'}
@@ -548,31 +691,46 @@ def create_app(
 
     # -- the live channel
 
+    clients: set[WebSocket] = set()
+
     @app.websocket("/ws")
     async def live(websocket: WebSocket) -> None:
         await websocket.accept()
+        if len(clients) >= limits.MAX_CLIENTS:
+            await websocket.close(
+                1013, f"{limits.MAX_CLIENTS} pages are open, the most served: close one"
+            )
+            return
+        clients.add(websocket)
         client: dict[str, Any] = {"view": View(), "frame": None, "fps": PREVIEW_RATE}
+        closing: list[tuple[int, str]] = []
+
+        async def send(data: bytes | str) -> None:
+            # A page that does not read would hold its messages in memory for ever (and
+            # keep the keep-alive ping from being sent): it is dropped.
+            sent = (
+                websocket.send_bytes(data) if isinstance(data, bytes) else websocket.send_text(data)
+            )
+            await asyncio.wait_for(sent, limits.SEND_TIMEOUT)
 
         async def listen() -> None:
             while True:
-                message = await websocket.receive_json()
-                if isinstance(message, dict) and message.get("type") == "view":
-                    try:
-                        client["view"] = View(
-                            float(message["x0"]),
-                            float(message["y0"]),
-                            float(message["x1"]),
-                            float(message["y1"]),
-                            int(message["width"]),
-                            int(message["height"]),
-                        )
-                    except (KeyError, TypeError, ValueError):
-                        continue
-                    client["frame"] = None
-                    # A slower live view leaves a small machine's CPU to the measurement.
-                    fps = message.get("fps")
-                    if isinstance(fps, int | float) and 0 < fps <= PREVIEW_RATE:
-                        client["fps"] = float(fps)
+                message = await websocket.receive()
+                if message["type"] == "websocket.disconnect":
+                    return
+                try:
+                    view = read_message(message)
+                except MessageError as error:
+                    if error.code is not None:
+                        closing.append((error.code, error.detail))
+                        return
+                    await send(json.dumps({"type": "error", "detail": error.detail}))
+                    continue
+                client["view"] = View(view.x0, view.y0, view.x1, view.y1, view.width, view.height)
+                client["frame"] = None
+                # A slower live view leaves a small machine's CPU to the measurement.
+                if view.fps is not None:
+                    client["fps"] = min(view.fps, PREVIEW_RATE)
 
         listener = asyncio.create_task(listen())
         number, since = 0, 0
@@ -587,17 +745,18 @@ def create_app(
                 frames = max(1, round(STATUS_RATE / client["fps"]))
                 rate = client["fps"] * frames
                 every = max(1, round(rate / STATUS_RATE))
-                # Cheap calls (a strided view, a few dicts) run inline: a thread hop per
-                # tick would cost more than they do.
+                # A strided view runs inline: a thread hop per tick would cost more than
+                # it does. The status (the focus reads a frame) and the samples (up to
+                # HISTORY_VALUES numbers as JSON) are made in a thread.
                 data = None
                 # A new view (zoom, pan, resize) is drawn at the next tick.
                 if tick % frames == 0 or client["frame"] is None:
                     data = controller.preview(client["view"], since=client["frame"])
                 if data is not None:
                     client["frame"] = int.from_bytes(data[4:8], "little")
-                    await websocket.send_bytes(data)
+                    await send(data)
                 if tick % every == 0:
-                    await websocket.send_json(_status(controller))
+                    await send(await asyncio.to_thread(_status_text, controller))
                 # Samples are polled at every tick, so the first of a measurement is
                 # plotted at once; later ones go in batches at the status rate.
                 current, count = controller.progress()
@@ -605,19 +764,27 @@ def create_app(
                 if reset or (count > since and (since == 0 or tick % every == 0)):
                     if reset:
                         number, since = current, 0
-                    batch = controller.samples(since, most=HISTORY if since == 0 else 60)
-                    batch.update(type="samples", reset=reset)
-                    since = batch["count"]
-                    await websocket.send_json(batch)
+                    since, text = await asyncio.to_thread(
+                        _samples_text, controller, since, HISTORY if since == 0 else 60, reset
+                    )
+                    await send(text)
                 tick += 1
                 await asyncio.sleep(1.0 / rate)
+            if closing:
+                code, reason = closing[0]
+                await asyncio.wait_for(websocket.close(code, _reason(reason)), limits.SEND_TIMEOUT)
+        except TimeoutError:
+            log.warning("a page that did not read for %g s was dropped", limits.SEND_TIMEOUT)
         except (WebSocketDisconnect, RuntimeError):
             pass
         finally:
+            clients.discard(websocket)
             listener.cancel()
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await listener
 
+    # A body over its limit is answered 413 before a route reads it.
+    app.add_middleware(BodyLimit)
     if token is not None:
         app.add_middleware(TokenGuard, token=token)
     # Added last, so outermost: a request from another site is refused before the token
@@ -636,6 +803,29 @@ def _status(controller: Controller) -> dict[str, Any]:
         "measurement": controller.measurement_status(),
         "focus": controller.focus(),
     }
+
+
+def _status_text(controller: Controller) -> str:
+    return json.dumps(_status(controller))
+
+
+def _samples_text(controller: Controller, since: int, most: int, reset: bool) -> tuple[int, str]:
+    """Return ``(count, JSON)``: the samples message after the first `since`."""
+    batch = controller.samples(since, most=most, values=limits.HISTORY_VALUES)
+    batch.update(type="samples", reset=reset)
+    return batch["count"], json.dumps(batch)
+
+
+def _reason(text: str) -> str:
+    """Return `text` cut to the 123 bytes of UTF-8 a close frame's reason may hold."""
+    data = text.encode()
+    return text if len(data) <= 123 else data[:120].decode(errors="ignore") + "…"
+
+
+def _detail(error: Exception, most: int = 1000) -> str:
+    """Return an error's message for an answer, cut to `most` characters."""
+    text = str(error)
+    return text if len(text) <= most else text[: most - 1] + "…"
 
 
 def _version() -> str:
@@ -732,7 +922,9 @@ class LiveServer:
             ssl_keyfile=None if keyfile is None else os.fspath(keyfile),
             log_level="warning",
             lifespan="off",
-            ws_ping_interval=20,
+            ws_ping_interval=limits.PING_INTERVAL,
+            ws_ping_timeout=limits.PING_TIMEOUT,
+            ws_max_size=limits.MAX_MESSAGE,
             # Deflating every preview (speckle hardly compresses) would cost the server
             # several ms of CPU per frame and the browser as much to inflate it.
             ws_per_message_deflate=False,
