@@ -3,9 +3,10 @@
 The same session serves the command line, the web app and the batch engine: it reads a
 frame, measures it, writes its row at once and tells its listeners, until the source ends,
 a limit is reached or it is asked to stop. A frame that cannot be read, or whose size
-differs from the reference, becomes a row of NaN and a logged warning; the measurement
-goes on. Whatever stops it (the end, a limit, Ctrl-C, SIGTERM), the recorder is closed and
-``meta.json`` says how it ended.
+differs from the reference, becomes a row of NaN and a logged warning, counted in
+``meta.json``'s ``unreadable_frames``; the measurement goes on. Whatever stops it (the end,
+a limit, Ctrl-C, SIGTERM, a source that fails: ``"failed"`` with its ``error``), the
+recorder is closed and ``meta.json`` says how it ended.
 
 From a camera that reports its chip temperature (thesis 6.1), ``results.csv`` gets a
 ``temperature_c`` column after ``time_s``: the frame's own reading where the driver gives
@@ -128,6 +129,9 @@ class Session:
         Replay a recording at its recorded frame rate, as a live camera.
     listeners : sequence of callable, optional
         Called with each sample, after its row is written.
+    opened : callable, optional
+        Called with the results folder as soon as it is made (before the first row), so
+        that whoever watches the measurement knows where it writes, should it die.
     """
 
     def __init__(
@@ -140,6 +144,7 @@ class Session:
         save_frames: bool = False,
         paced: bool = False,
         listeners: Sequence[Listener] = (),
+        opened: Callable[[Path], None] | None = None,
     ) -> None:
         self.source = source
         self.config = config
@@ -148,6 +153,7 @@ class Session:
         self.save_frames = save_frames
         self.paced = paced
         self.listeners = list(listeners)
+        self.opened = opened
         self._stop = threading.Event()
 
     def stop(self) -> None:
@@ -216,6 +222,8 @@ class Session:
             status = "complete"
             failure: str | None = None
             try:
+                if self.opened is not None:
+                    self.opened(recorder.folder)
                 for frame in _chain(reference, frames):
                     if self._stop.is_set():
                         status = "interrupted"
@@ -242,13 +250,22 @@ class Session:
                 summary.seconds = time.monotonic() - started
                 summary.status = status
                 summary.dropped_frames = self.source.dropped_frames
-                recorder.close(status=status, error=failure, meta=self._end(thermometer))
+                recorder.close(
+                    status=status, error=failure, meta=self._end(thermometer, summary)
+                )
                 self.source.close()
         return summary
 
-    def _end(self, thermometer: _Thermometer | None) -> dict[str, Any]:
-        """Return what only the end knows: dropped frames, the camera's state, temperature."""
-        end: dict[str, Any] = {"dropped_frames": self.source.dropped_frames}
+    def _end(self, thermometer: _Thermometer | None, summary: SessionSummary) -> dict[str, Any]:
+        """Return what only the end knows: dropped and unreadable frames, camera, temperature.
+
+        ``unreadable_frames`` counts the rows of NaN for frames that could not be read (or
+        were not of the reference's size): a measurement can be complete and hold them.
+        """
+        end: dict[str, Any] = {
+            "dropped_frames": self.source.dropped_frames,
+            "unreadable_frames": summary.bad_frames,
+        }
         try:
             state = self.source.status()
         except Exception as error:  # a camera gone for good still gets its results closed

@@ -13,7 +13,8 @@ A results folder (DESIGN.md) holds
     the measurement runs, then ``"complete"``, ``"interrupted"``, ``"failed"`` or what
     the caller passes to :meth:`ResultsRecorder.close`, with ``finished`` and ``frames``
     (rows written). A folder whose status is still ``"running"`` is one whose
-    measurement crashed or was killed; its rows are all there up to the crash.
+    measurement crashed or was killed; its rows are all there up to the crash. A process
+    that watched the writer records such an end with :func:`close_abandoned`.
 ``frames/`` (when saving images is asked for)
     Each image as an uncompressed TIFF, ``frame_000042.tif``, numbered by the row's
     ``frame``. TIFF and not PNG because it is fast enough for the per-frame path: on a
@@ -80,6 +81,7 @@ __all__ = [
     "Results",
     "ResultsFormatError",
     "ResultsRecorder",
+    "close_abandoned",
     "format_rows",
     "read_results",
 ]
@@ -687,6 +689,49 @@ class ResultsRecorder:
     def __repr__(self) -> str:
         state = "closed" if self._closed else "open"
         return f"<ResultsRecorder {os.fspath(self.folder)!r}, {self.rows} rows, {state}>"
+
+
+def close_abandoned(
+    folder: str | os.PathLike[str], *, error: str, status: str = "failed"
+) -> bool:
+    """Record the end of a measurement whose writer died (``kill -9``, a crash) in its folder.
+
+    Whoever watched the writer's process, and saw it end without closing its recorder,
+    calls this: ``meta.json`` then says ``status`` (``"failed"``), ``error``, ``finished``
+    and ``frames`` (the complete rows of ``results.csv``), rather than ``"running"`` for
+    ever. The rows stay as they are.
+
+    Parameters
+    ----------
+    folder : str or path-like
+        The results folder.
+    error : str
+        What happened, for ``meta.json``'s ``error``.
+    status : str, optional
+        The end to record.
+
+    Returns
+    -------
+    bool
+        True when ``meta.json`` was changed; False when it already told an end (the
+        recorder was closed after all) or there is no ``meta.json`` to change.
+    """
+    path = Path(folder)
+    meta_path = path / META_FILE
+    try:
+        meta = json.loads(meta_path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    if not isinstance(meta, dict) or meta.get("status") != "running":
+        return False
+    try:
+        data = (path / RESULTS_FILE).read_bytes().rstrip(b"\0")
+        rows = max(data.count(b"\n") - 1, 0)  # complete lines after the header
+    except OSError:
+        rows = 0
+    meta.update(finished=_now(), frames=rows, status=status, error=str(error))
+    _write_json(meta_path, meta)
+    return True
 
 
 @dataclass(frozen=True, eq=False)

@@ -110,6 +110,8 @@ FOCUS_HISTORY = 120
 #: Least seconds between two focus readings; while measuring, when focusing is done.
 FOCUS_INTERVAL = 0.5
 FOCUS_INTERVAL_MEASURING = 2.0
+#: Seconds STOP waits for the results folder to be closed before it answers "closing".
+STOP_WAIT = 30.0
 #: Seconds between two polls of the camera's status.
 STATUS_INTERVAL = 1.0
 #: The displacement noise above which a subset counts as too plain, px.
@@ -245,6 +247,8 @@ class _Measurement:
     started: float
     device_dropped_at_start: int = 0
     done: bool = False
+    #: STOP was asked: the folder is being closed.
+    stopping: bool = False
 
     @property
     def reads_itself(self) -> bool:
@@ -457,6 +461,14 @@ class Controller:
         except Exception as error:  # shown in the status; the server stays up
             log.exception("acquisition from %s failed", self._source.description)
             self._acquisition_error = f"{type(error).__name__}: {error}"
+            measurement = self._measurement
+            if measurement is not None and not measurement.done:
+                # Told before the ring is finished: the measurement ends "failed" with
+                # this error, not "complete".
+                measurement.process.send_failure(
+                    f"the source failed after {measurement.frames.offered} frames: "
+                    f"{self._acquisition_error}"
+                )
         finally:
             self._ended = True
             measurement = self._measurement
@@ -1228,8 +1240,11 @@ class Controller:
         summary = measurement.summary
         if summary is not None:
             measurement.folder = summary.folder
-        elif measurement.error:
-            log.error("the measurement failed: %s", measurement.error)
+        else:
+            # The folder it wrote, or the one made for its failure (MeasuringProcess).
+            measurement.folder = measurement.process.folder or measurement.folder
+            if measurement.error:
+                log.error("the measurement failed: %s", measurement.error)
         measurement.done = True
         self._changed()
 
@@ -1242,8 +1257,14 @@ class Controller:
         self._count_device_drops(measurement)
         measurement.frames.finish()
 
-    def stop_measurement(self, *, wait: float = 10.0) -> dict[str, Any]:
+    def stop_measurement(self, *, wait: float = STOP_WAIT) -> dict[str, Any]:
         """Stop the measurement after the frames already acquired; wait for its folder.
+
+        A measurement stopped at once after it started still gets its first frame, the
+        reference, measured: STOP waits for it. Its folder is then complete when the
+        answer's ``state`` is ``"idle"`` (``status`` says how it ended); ``"closing"``
+        says that the measuring process is still writing after `wait` seconds, and the
+        folder is complete once `measurement_status` says ``"idle"``.
 
         Parameters
         ----------
@@ -1263,8 +1284,21 @@ class Controller:
         measurement = self._measurement
         if measurement is None or measurement.done:
             raise ConflictError("no measurement is running")
+        deadline = time.monotonic() + wait
+        process = measurement.process
+        while (
+            not measurement.stopping
+            and measurement.samples.count < 1
+            and not process.done.is_set()
+            and time.monotonic() < deadline
+        ):
+            # Not yet its first sample (its process starting): wait for it, lest the
+            # measurement end with no frame and no folder.
+            process.wait(0.01)
+        measurement.stopping = True
+        self._changed()
         self._finish(measurement)
-        measurement.process.wait(wait)
+        process.wait(max(deadline - time.monotonic(), 0.0))
         return self.measurement_status()
 
     def measurement_status(self) -> dict[str, Any]:
@@ -1273,12 +1307,14 @@ class Controller:
         Returns
         -------
         dict
-            ``state`` (``"idle"``, ``"measuring"``), ``number`` (counts measurements),
-            ``folder``, ``name``, ``frames`` (rows written), ``elapsed_s``, ``rate``
-            (samples/s over the last second or so), ``mean_rate``, ``dropped`` (frames
-            the measurement could not take), ``lag_s`` (from acquiring a frame to its
-            row written), ``queued``, ``status`` (``complete``, ``interrupted``...),
-            ``error`` and ``pid`` (the measuring process's).
+            ``state`` (``"idle"``, ``"measuring"``, ``"closing"``: stopped, its folder
+            being closed), ``number`` (counts measurements), ``folder``, ``name``,
+            ``frames`` (rows written), ``elapsed_s``, ``rate`` (samples/s over the last
+            second or so), ``mean_rate``, ``dropped`` (frames the measurement could not
+            take), ``unreadable`` (rows of NaN for frames that could not be read, at the
+            end), ``lag_s`` (from acquiring a frame to its row written), ``queued``,
+            ``status`` (``running``, then ``complete``, ``interrupted``, ``failed``...,
+            as its ``meta.json`` says), ``error`` and ``pid`` (the measuring process's).
         """
         measurement = self._measurement
         if measurement is None:
@@ -1299,7 +1335,9 @@ class Controller:
         summary = measurement.summary
         lag = measurement.samples.lag
         return {
-            "state": "idle" if measurement.done else "measuring",
+            "state": "idle"
+            if measurement.done
+            else ("closing" if measurement.stopping else "measuring"),
             "number": self._measurement_number,
             "folder": str(measurement.folder),
             "name": measurement.folder.name,
@@ -1312,7 +1350,10 @@ class Controller:
             - measurement.device_dropped_at_start,
             "lag_s": None if math.isnan(lag) else round(lag, 4),
             "queued": measurement.frames.depth,
-            "status": summary.status if summary else ("running" if not measurement.done else None),
+            "status": summary.status
+            if summary
+            else ("running" if not measurement.done else "failed" if measurement.error else None),
+            "unreadable": summary.bad_frames if summary else None,
             "unit": "mm" if measurement.config.px_per_mm else "px",
             "error": measurement.error,
             "pid": measurement.process.process.pid,

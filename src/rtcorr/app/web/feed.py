@@ -45,6 +45,7 @@ __all__ = [
     "FrameRing",
     "Replay",
     "SourceClosedByServerError",
+    "SourceFailedError",
     "detach",
     "facts_of",
     "ring_slots",
@@ -113,6 +114,10 @@ class SourceClosedByServerError(ConnectionError):
 
     def __init__(self, message: str = _SERVER_GONE) -> None:
         super().__init__(message)
+
+
+class SourceFailedError(OSError):
+    """The web server's source failed while measuring (a camera unplugged, a read error)."""
 
 
 def detach(memory: shared_memory.SharedMemory) -> None:
@@ -414,9 +419,16 @@ class Feed(FrameSource):
         ``bit_depth``, ``description`` and ``metadata``, which this one reports.
     status : Connection, optional
         Where the web server sends the camera's status each time it polls it (the session
-        samples the chip temperature from it); its end also says that the server is gone.
+        samples the chip temperature from it), and ``("failed", why)`` when its source
+        failed; its end also says that the server is gone.
     camera : dict, optional
         The camera's status when the measurement started.
+
+    Notes
+    -----
+    When the server's source failed, the feed yields the frames the ring still holds and
+    then raises `SourceFailedError` with the server's message: the measurement ends
+    ``"failed"`` with that error, not ``"complete"``.
     """
 
     format_name = "feed"
@@ -435,6 +447,7 @@ class Feed(FrameSource):
         self._status_connection = status
         self._camera = dict(camera or {})
         self._server_gone = False
+        self._failure: str | None = None
         self._source = facts["source"]
         self._shape = tuple(facts["shape"])  # type: ignore[assignment]
         self._dtype = np.dtype(facts["dtype"])
@@ -469,7 +482,11 @@ class Feed(FrameSource):
             return
         try:
             while connection.poll():
-                self._camera = connection.recv()
+                message = connection.recv()
+                if isinstance(message, tuple) and message[:1] == ("failed",):
+                    self._failure = str(message[1])
+                else:
+                    self._camera = message
         except (EOFError, OSError):
             self._server_gone = True
 
@@ -484,7 +501,13 @@ class Feed(FrameSource):
         return self._ring.dropped_frames
 
     def __iter__(self) -> Iterator[Frame]:
-        """Yield the ring's frames until the web server finishes it."""
+        """Yield the ring's frames until the web server finishes it.
+
+        Raises
+        ------
+        SourceFailedError
+            After the last frame, when the server's source failed.
+        """
         drained = time.monotonic()
         for frame, acquired in self._ring.frames(self._alive):
             if self.closed:
@@ -497,6 +520,10 @@ class Feed(FrameSource):
                 drained = now
                 self._receive()
             yield frame
+        # The server tells a failure before it finishes the ring: it is in the pipe now.
+        self._receive()
+        if self._failure is not None:
+            raise SourceFailedError(self._failure)
 
 
 class Replay(Feed):
@@ -532,12 +559,18 @@ class Replay(Feed):
         return 0
 
     def __iter__(self) -> Iterator[Frame]:
-        """Yield the recording's frames until its end, or until the server finishes."""
+        """Yield the recording's frames until its end, or until the server finishes.
+
+        The first readable frame (the reference) is yielded even when the server has
+        finished already (STOP at once after START): every measurement has its folder.
+        """
         ring = self._ring
         checked = time.monotonic()
+        referenced = False
         for frame in self._real:
-            if self.closed or ring.finished:
+            if self.closed or (ring.finished and referenced):
                 return
+            referenced = referenced or frame.image is not None
             now = time.monotonic()
             self.acquired_at = now
             if now - checked >= self.DRAIN_INTERVAL:  # an orphan stops within a second

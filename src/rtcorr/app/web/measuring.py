@@ -50,6 +50,7 @@ from rtcorr.app.session import Limits, Session, SessionSummary
 from rtcorr.app.web.feed import Feed, FrameRing, Replay, detach, shared_budget
 from rtcorr.core.tracking import Sample
 from rtcorr.io.config import MeasurementConfig
+from rtcorr.io.recorders import ResultsRecorder, close_abandoned
 from rtcorr.io.sources import FrameSource, open_source
 
 __all__ = ["MeasuringProcess", "SampleRing", "context", "warm_up"]
@@ -314,9 +315,16 @@ class MeasuringProcess:
     (`FrameRing.unlink`), the sample ring by its maker, who reads it after the end.
 
     `start` starts the process; a thread waits for its end, sets `summary` or `error`
-    and calls `on_end` with this object. The process ends by itself at the end of a
-    recording, or when the ring is finished (and, for a stream, drained); `terminate`
+    and calls `on_end` with this object, and only then says it is `done` (so that whoever
+    waits for the end sees what `on_end` recorded). The process ends by itself at the end
+    of a recording, or when the ring is finished (and, for a stream, drained); `terminate`
     ends it at once (the recorder's rows so far stay on disk).
+
+    Every measurement started ends in a results folder whose ``meta.json`` says how it
+    ended: the process tells its `folder` as soon as it is made; when the process dies
+    without closing it (``kill -9``), ``meta.json`` is closed here as ``"failed"`` with the
+    exit code (`~rtcorr.io.recorders.close_abandoned`); when it fails before making one (no
+    readable frame), the folder is made here, with no rows, ``"failed"`` and the error.
     """
 
     def __init__(self, job: Job, frames: FrameRing, samples: SampleRing) -> None:
@@ -334,6 +342,8 @@ class MeasuringProcess:
         )
         self.summary: SessionSummary | None = None
         self.error: str | None = None
+        #: The results folder the process writes, once it has made it.
+        self.folder: Path | None = None
         self.done = threading.Event()
         self._watcher: threading.Thread | None = None
         self._send_lock = threading.Lock()
@@ -350,17 +360,27 @@ class MeasuringProcess:
         self._watcher.start()
 
     def _wait(self, on_end: Any) -> None:
+        kind, value = "failed", None
         try:
-            kind, value = self._result_reader.recv()
+            while True:
+                kind, value = self._result_reader.recv()
+                if kind != "folder":
+                    break
+                self.folder = Path(value)
         except (EOFError, OSError):
             kind, value = "failed", None
         self.process.join(timeout=30)
         if kind == "done":
             self.summary = value
+            self.folder = value.folder
         else:
             self.error = value or (
                 f"the measuring process ended unexpectedly (exit code {self.process.exitcode})"
             )
+            try:
+                self._record_failure(self.error)
+            except Exception:  # a full disk: the error is still shown, and logged
+                log.exception("the failed measurement's folder could not be written")
         # The acquisition thread stops offering frames to a process that is gone, and
         # lets go of its mapping when it sees that; the memory's name can go now.
         self.frames.finish()
@@ -368,9 +388,38 @@ class MeasuringProcess:
         self._result_reader.close()
         with self._send_lock:
             self._status_writer.close()
-        self.done.set()
-        if on_end is not None:
-            on_end(self)
+        try:
+            if on_end is not None:
+                on_end(self)
+        finally:
+            self.done.set()
+
+    def _record_failure(self, error: str) -> None:
+        # The session closes its folder as "failed" itself when it can; this is for when it
+        # could not: killed, or failed before its folder was made.
+        if self.folder is not None:
+            close_abandoned(self.folder, error=error)
+            return
+        config = self.job.config
+        columns = ["frame", "time_s"]
+        for point in config.points:
+            columns += [f"{point.name}_{key}" for key in ("u", "v", "quality")]
+        for gauge in config.extensometers:
+            columns += [f"{gauge.name}_{key}" for key in ("dx", "dy", "extension", "strain")]
+        facts = self.job.facts
+        meta = {
+            "config": config.as_dict(),
+            "units": {"length": "mm" if config.px_per_mm else "px", "time": "s"},
+            "source": {
+                "description": facts.get("description"),
+                "frame_rate": facts.get("frame_rate"),
+                "shape": list(facts.get("shape", ())),
+            },
+            "columns": columns,
+        }
+        recorder = ResultsRecorder(self.job.folder, columns, meta, fsync_interval=None)
+        recorder.close("failed", error=error)
+        self.folder = recorder.folder
 
     def send_status(self, status: dict[str, Any]) -> None:
         """Give the process the camera's status just polled (the chip temperature)."""
@@ -379,6 +428,14 @@ class MeasuringProcess:
                 return
             with contextlib.suppress(OSError, ValueError):  # the process has just ended
                 self._status_writer.send(status)
+
+    def send_failure(self, why: str) -> None:
+        """Tell the process that the source failed (before finishing the ring)."""
+        with self._send_lock:
+            if self.done.is_set():
+                return
+            with contextlib.suppress(OSError, ValueError):  # the process has just ended
+                self._status_writer.send(("failed", why))
 
     def wait(self, timeout: float | None = None) -> bool:
         """Wait for the end; return True when it came."""
@@ -413,6 +470,9 @@ def _run(
             limits=job.limits,
             save_frames=job.save_frames,
             listeners=[on_sample],
+            # The server learns where the results go before the first row: should this
+            # process die, it records the end there.
+            opened=lambda folder: result.send(("folder", str(folder))),
         )
         summary = session.run()
     except BaseException as error:  # told to the web server, which shows it
