@@ -274,7 +274,7 @@ def with_page(images: list[np.ndarray], out: Path, playwright, view_rate: str = 
             controller.load_config(CONFIG)
             page = open_page(browser, server.url, view_rate)
             page.click("[data-testid=start]")
-            page.wait_for_function("document.body.dataset.plotted === 'true'", timeout=30_000)
+            page.wait_for_function("() => document.body.dataset.plotted === 'true'", timeout=30_000)
             status = run_to_end(controller)
             plotted = page.evaluate(
                 "document.getElementById('plots').data.find((d) => d.name === 'p1 u').x.length"
@@ -295,12 +295,13 @@ def latency(out: Path, playwright, trials: int = 5) -> list[float]:
             page = open_page(browser, server.url)
             for _ in range(trials):
                 page.click("[data-testid=start]")
-                page.wait_for_function("document.body.dataset.firstPlotMs !== undefined")
+                page.wait_for_function("() => document.body.dataset.firstPlotMs !== undefined")
                 times.append(float(page.get_attribute("body", "data-first-plot-ms")))
                 time.sleep(0.5)
                 page.click("[data-testid=stop]")
                 page.wait_for_function(
-                    "document.querySelector('[data-testid=state]').textContent.startsWith('idle')"
+                    "() => document.querySelector('[data-testid=state]')"
+                    ".textContent.startsWith('idle')"
                 )
                 time.sleep(0.3)
     finally:

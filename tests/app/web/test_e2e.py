@@ -129,7 +129,7 @@ def test_a_measurement_by_clicks_against_the_truth(gui, page) -> None:
     url, project = gui
     page.goto(url)
     page.wait_for_selector("[data-testid=live-view][data-frame]", state="attached", timeout=15_000)
-    page.wait_for_function("document.body.dataset.connected === 'true'")
+    page.wait_for_function("() => document.body.dataset.connected === 'true'")
     time.sleep(0.3)  # the layout settles (plots drawn), so the view is final
 
     page.click("[data-testid=tool-extensometer]")
@@ -145,10 +145,12 @@ def test_a_measurement_by_clicks_against_the_truth(gui, page) -> None:
     _click(page, 300, 400)
     page.fill("[data-testid=scale-length]", "10")
     page.click("[data-testid=scale-apply]")
-    page.wait_for_function("document.querySelector('#scale-value').textContent.includes('px/mm')")
+    page.wait_for_function(
+        "() => document.querySelector('#scale-value').textContent.includes('px/mm')"
+    )
 
     page.click("[data-testid=start]")
-    page.wait_for_function("document.body.dataset.plotted === 'true'", timeout=10_000)
+    page.wait_for_function("() => document.body.dataset.plotted === 'true'", timeout=10_000)
     first_plot_ms = float(page.get_attribute("body", "data-first-plot-ms"))
     time.sleep(2.5)
     ARTIFACTS.mkdir(exist_ok=True)
@@ -235,15 +237,16 @@ def test_closing_the_page_does_not_stop_the_measurement(gui, page, chromium: Pat
             await fetch('/api/measurement/start', {method: 'POST'});
         }"""
     )
-    page.wait_for_function("document.body.dataset.plotted === 'true'", timeout=10_000)
+    page.wait_for_function("() => document.body.dataset.plotted === 'true'", timeout=10_000)
     page.close()
     time.sleep(1.0)
     again = page.context.new_page()
     again.goto(url)
     again.wait_for_function(
-        "document.querySelector('[data-testid=state]').textContent === 'measuring'", timeout=10_000
+        "() => document.querySelector('[data-testid=state]').textContent === 'measuring'",
+        timeout=10_000,
     )
-    again.wait_for_function("document.body.dataset.plotted === 'true'", timeout=10_000)
+    again.wait_for_function("() => document.body.dataset.plotted === 'true'", timeout=10_000)
     # The plots show the history measured while no page was open.
     points = again.evaluate(
         "document.getElementById('plots').data.find((d) => d.name === 'e1').x.length"
@@ -251,7 +254,7 @@ def test_closing_the_page_does_not_stop_the_measurement(gui, page, chromium: Pat
     assert points > 25
     again.click("[data-testid=stop]")
     again.wait_for_function(
-        "document.querySelector('[data-testid=state]').textContent.startsWith('idle')"
+        "() => document.querySelector('[data-testid=state]').textContent.startsWith('idle')"
     )
 
 
@@ -271,12 +274,14 @@ def test_sigterm_ends_the_running_measurement_properly(tmp_path: Path, web_extra
         while url is None:
             line = process.stdout.readline()
             assert line, "rtcorr gui ended before it served"
-            found = re.search(r"open (http://\S+)", line)
+            found = re.search(r"open (http://\S+/)\?token=(\S+)", line)
             url = found.group(1) if found else None
-        httpx.post(url + "api/points", json={"name": "a", "x": 200, "y": 240}).raise_for_status()
-        httpx.post(url + "api/measurement/start").raise_for_status()
+        # rtcorr gui made a token (printed in the address): a script sends it as a header.
+        api = httpx.Client(base_url=url, headers={"Authorization": f"Bearer {found.group(2)}"})
+        api.post("api/points", json={"name": "a", "x": 200, "y": 240}).raise_for_status()
+        api.post("api/measurement/start").raise_for_status()
         deadline = time.monotonic() + 20
-        while httpx.get(url + "api/measurement").json()["frames"] < 10:
+        while api.get("api/measurement").json()["frames"] < 10:
             assert time.monotonic() < deadline, "no frames measured"
             time.sleep(0.1)
         process.send_signal(signal.SIGTERM)
