@@ -439,3 +439,27 @@ def test_a_result_linked_out_of_the_project_is_not_served(
     (folder / "real.csv").write_text("frame,time_s\n0,0.0\n")
     (folder / "results.csv").symlink_to(folder / "real.csv")
     assert httpx.get(base + "results.csv").text.startswith("frame,time_s")
+
+
+# -- code that runs from data -------------------------------------------------------------
+
+
+def test_the_page_cannot_name_a_library_to_load(server) -> None:
+    import httpx
+
+    base = server.base_url
+    httpx.post(base + "api/points", json={"x": 160, "y": 120}).raise_for_status()
+    before = httpx.get(base + "api/config").text
+    planted = before + '\n[camera]\ncti = "/tmp/planted.so"\n'
+    answer = httpx.put(
+        base + "api/config", content=planted, headers={"Content-Type": "application/toml"}
+    )
+    assert answer.status_code == 422
+    assert "cti cannot be set from the page" in answer.json()["detail"]
+    after = httpx.get(base + "api/config").text
+    assert after == before
+    assert "cti" not in httpx.get(base + "api/config", params={"download": "true"}).text
+    # The rest of a [camera] table is taken.
+    camera = before + "\n[camera]\nexposure_us = 2000.0\n"
+    answer = httpx.put(base + "api/config", content=camera, headers={"Content-Type": "text/plain"})
+    assert answer.status_code == 200, answer.text
