@@ -19,7 +19,10 @@ them. Against a Session over the same frames they agree to the tracker's converg
 
 Workers: a local :class:`concurrent.futures.ProcessPoolExecutor` (forkserver) by
 default, or Dask: ``scheduler="local"`` starts a ``LocalCluster`` with one thread per
-worker process, any other string is the address of a running scheduler. The parent keeps
+worker process, any other string is the address of a running scheduler. Dask's protocol
+carries pickles, which run code where they are loaded: a scheduler address must be one
+you trust, on a network you trust, or a ``tls://`` one reached with ``security`` (Dask's
+mutual TLS: `scheduler_security`). The parent keeps
 at most two chunks per worker in flight and writes the rows in order, so its memory does
 not grow with the sequence either.
 
@@ -66,7 +69,7 @@ from rtcorr.io.recorders import (
 from rtcorr.io.sources import FrameSequence, open_source
 from rtcorr.io.sources._base import SequenceView
 
-__all__ = ["CHUNK", "HDF5_FILE", "BatchSummary", "measure_batch", "run_batch"]
+__all__ = ["CHUNK", "HDF5_FILE", "BatchSummary", "measure_batch", "run_batch", "scheduler_security"]
 
 log = logging.getLogger("rtcorr.batch")
 
@@ -273,6 +276,7 @@ def _results(
     chunks: list[tuple[int, int, int]],
     workers: int,
     scheduler: str | None,
+    security: Any = None,
 ) -> Iterator[_Rows]:
     """Rows of the chunks, in order."""
     if scheduler is None and (workers <= 1 or len(chunks) <= 1 or not job.source):
@@ -306,7 +310,7 @@ def _results(
             finally:
                 pool.shutdown(wait=True, cancel_futures=True)
         return
-    yield from _dask_results(job, chunks, workers, scheduler)
+    yield from _dask_results(job, chunks, workers, scheduler, security)
 
 
 def _local_cluster(workers: int) -> Any:
@@ -339,8 +343,77 @@ def _local_cluster(workers: int) -> Any:
         )
 
 
+def scheduler_security(spec: Any) -> Any:
+    """Return the `distributed.security.Security` a batch connects to its scheduler with.
+
+    Parameters
+    ----------
+    spec : None, Security or str
+        None: none (plain ``tcp://``). A ``Security`` as is. ``"dask-config"``: the TLS
+        settings of Dask's configuration (``distributed.comm.tls.*`` in
+        ``~/.config/dask/*.yaml`` or ``DASK_DISTRIBUTED__COMM__TLS__...`` variables).
+        Else ``"ca=FILE,cert=FILE,key=FILE"`` (PEM; ``key`` may be left out when the
+        certificate file holds it): the CA that signed the cluster's certificates and
+        this client's own, encryption required.
+
+    Returns
+    -------
+    Security or None
+
+    Raises
+    ------
+    InvalidInputError
+        For a spec of another form, or a file that does not exist.
+    """
+    if spec is None:
+        return None
+    try:
+        from distributed.security import Security
+    except ImportError:  # pragma: no cover - dask is a dependency of the batch extra
+        raise InvalidInputError(
+            "a Dask scheduler needs dask.distributed: `pip install 'dask[distributed]'`"
+        ) from None
+    if isinstance(spec, Security):
+        return spec
+    usage = (
+        "scheduler security must be 'dask-config' (Dask's configured TLS) or "
+        "'ca=FILE,cert=FILE,key=FILE' (PEM files)"
+    )
+    if not isinstance(spec, str) or not spec.strip():
+        raise InvalidInputError(f"{usage}, got {spec!r}")
+    if spec.strip() == "dask-config":
+        security = Security()
+        if security.tls_ca_file is None or security.tls_client_cert is None:
+            raise InvalidInputError(
+                "scheduler security 'dask-config': Dask's configuration has no TLS "
+                "distributed.comm.tls.ca-file and client cert (see docs/dynamics.md)"
+            )
+        return security
+    files: dict[str, str] = {}
+    for part in spec.split(","):
+        name, equals, value = part.partition("=")
+        name, value = name.strip(), value.strip()
+        if not equals or name not in ("ca", "cert", "key") or not value or name in files:
+            raise InvalidInputError(f"{usage}, got {spec[:200]!r}")
+        if not Path(value).is_file():
+            raise InvalidInputError(f"scheduler security: the {name} file {value!r} does not exist")
+        files[name] = value
+    if "ca" not in files or "cert" not in files:
+        raise InvalidInputError(f"{usage}: ca and cert are needed, got {spec[:200]!r}")
+    return Security(
+        tls_ca_file=files["ca"],
+        tls_client_cert=files["cert"],
+        tls_client_key=files.get("key"),
+        require_encryption=True,
+    )
+
+
 def _dask_results(
-    job: _Job, chunks: list[tuple[int, int, int]], workers: int, scheduler: str
+    job: _Job,
+    chunks: list[tuple[int, int, int]],
+    workers: int,
+    scheduler: str,
+    security: Any = None,
 ) -> Iterator[_Rows]:
     try:
         from dask.distributed import Client
@@ -354,10 +427,15 @@ def _dask_results(
         client = Client(cluster)
     else:
         try:
-            client = Client(scheduler, timeout=_CONNECT_TIMEOUT)
-        except (OSError, TimeoutError, ValueError) as error:
+            client = Client(scheduler, timeout=_CONNECT_TIMEOUT, security=security)
+        except (OSError, TimeoutError, ValueError, TypeError) as error:
+            hint = (
+                ": a tls:// scheduler needs --scheduler-security (docs/dynamics.md)"
+                if scheduler.startswith("tls://") and security is None
+                else ""
+            )
             raise InvalidInputError(
-                f"cannot reach the Dask scheduler at {scheduler!r}: {error}"
+                f"cannot reach the Dask scheduler at {scheduler!r}: {error}{hint}"
             ) from None
     try:
         threads = sum(client.nthreads().values()) or workers
@@ -618,6 +696,7 @@ def measure_batch(
     frames: int | None = None,
     hdf5: bool = True,
     progress: bool = False,
+    security: Any = None,
 ) -> BatchSummary:
     """Measure a recorded sequence in chunks over worker processes (library API).
 
@@ -634,7 +713,8 @@ def measure_batch(
         Worker processes (or Dask workers of a ``"local"`` cluster).
     scheduler : None, "local" or str
         None: a local process pool; ``"local"``: a Dask LocalCluster; else a Dask
-        scheduler address.
+        scheduler address. Dask's protocol carries pickles, which run code: a trusted
+        scheduler only.
     chunk : int
         Frames per chunk (fixed boundaries: results do not depend on the workers).
     frames : int, optional
@@ -643,6 +723,8 @@ def measure_batch(
         Also write ``results.h5``.
     progress : bool
         Show progress on standard error.
+    security : None, Security or str
+        How to reach a ``tls://`` scheduler (`scheduler_security`): Dask's TLS.
 
     Returns
     -------
@@ -655,6 +737,11 @@ def measure_batch(
         written then.
     """
     _check(workers, chunk, frames, scheduler)
+    if security is not None and scheduler in (None, "local"):
+        raise InvalidInputError(
+            "scheduler security is for a scheduler address (tls://host:port), not for local workers"
+        )
+    secured = scheduler_security(security)
     settings = _config(config)
     if settings.mode != "small":
         raise InvalidInputError(
@@ -668,7 +755,7 @@ def measure_batch(
     try:
         return _measure(
             sequence, name, view, settings, Path(out), workers, scheduler, chunk, frames,
-            hdf5, progress,
+            hdf5, progress, secured,
         )  # fmt: skip
     finally:
         if owned:
@@ -687,6 +774,7 @@ def _measure(
     frames: int | None,
     hdf5: bool,
     progress: bool,
+    security: Any = None,
 ) -> BatchSummary:
     if len(sequence) == 0:
         raise InvalidInputError(f"{sequence.description} holds no frames")
@@ -738,7 +826,7 @@ def _measure(
                 table.append({c: results[c][table.rows : first] for c in columns})
         shown = _Progress(total, first, progress)
         chunks = list(_chunks(first, total, chunk))
-        for rows in _results(job, sequence, chunks, workers, scheduler):
+        for rows in _results(job, sequence, chunks, workers, scheduler, security):
             for message in rows.messages:
                 log.warning("%s", message)
             summary.messages += rows.messages
@@ -778,6 +866,7 @@ def run_batch(
     frames: int | None = None,
     hdf5: bool = True,
     progress: bool = True,
+    security: Any = None,
 ) -> int:
     """Run a batch measurement; return the exit code.
 
@@ -800,6 +889,7 @@ def run_batch(
             frames=frames,
             hdf5=hdf5,
             progress=progress,
+            security=security,
         )
     except (RtcorrError, OSError) as error:
         sys.stderr.write(f"rtcorr batch: {error}\n")

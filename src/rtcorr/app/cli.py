@@ -374,7 +374,14 @@ if typer is not None:
         out: Path = typer.Option(Path("results"), "--out", "-o", help="Results folder."),
         workers: int = typer.Option(2, min=1, help="Worker processes."),
         scheduler: str | None = typer.Option(
-            None, help="'local' for a local Dask cluster, or a Dask scheduler address."
+            None,
+            help="'local' for a local Dask cluster, or a Dask scheduler address: Dask "
+            "sends pickles (code), so a trusted scheduler only (docs/dynamics.md).",
+        ),
+        scheduler_security: str | None = typer.Option(
+            None,
+            help="Dask TLS for a tls:// scheduler: 'dask-config' (Dask's configured TLS) "
+            "or 'ca=FILE,cert=FILE,key=FILE'.",
         ),
         chunk: int | None = typer.Option(
             None, min=1, help="Frames per task (default 1024); results do not depend on workers."
@@ -392,6 +399,7 @@ if typer is not None:
                 out=out,
                 workers=workers,
                 scheduler=scheduler,
+                security=scheduler_security,
                 chunk=CHUNK if chunk is None else chunk,
                 frames=frames,
                 hdf5=hdf5,
