@@ -1257,7 +1257,7 @@ class Controller:
         self._count_device_drops(measurement)
         measurement.frames.finish()
 
-    def stop_measurement(self, *, wait: float = STOP_WAIT) -> dict[str, Any]:
+    def stop_measurement(self, *, wait: float | None = None) -> dict[str, Any]:
         """Stop the measurement after the frames already acquired; wait for its folder.
 
         A measurement stopped at once after it started still gets its first frame, the
@@ -1269,7 +1269,7 @@ class Controller:
         Parameters
         ----------
         wait : float, optional
-            Seconds to wait for the results folder to be closed.
+            Seconds to wait for the results folder to be closed, `STOP_WAIT` by default.
 
         Returns
         -------
@@ -1284,7 +1284,7 @@ class Controller:
         measurement = self._measurement
         if measurement is None or measurement.done:
             raise ConflictError("no measurement is running")
-        deadline = time.monotonic() + wait
+        deadline = time.monotonic() + (STOP_WAIT if wait is None else wait)
         process = measurement.process
         while (
             not measurement.stopping

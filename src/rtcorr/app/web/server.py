@@ -57,6 +57,7 @@ try:
     from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse, Response
     from fastapi.staticfiles import StaticFiles
     from pydantic import BaseModel, ConfigDict, Field
+    from starlette.exceptions import HTTPException as StarletteHTTPException
 except ImportError as error:  # pragma: no cover - depends on the environment
     raise ImportError(
         "rtcorr gui needs FastAPI and uvicorn: install the 'web' extra, pip install 'rtcorr[web]'"
@@ -238,6 +239,21 @@ _REFUSALS: dict[int | str, dict[str, Any]] = {
     422: _problem("A value that is not valid."),
 }
 _NOT_FOUND = {404: _problem("An unknown id, measurement or file.")}
+
+
+def _links(what: str, parameter: str, operations: tuple[str, ...]) -> dict[int | str, Any]:
+    """Return the 201 answer of a route that makes a gauge: its id links to those taking it."""
+    return {
+        201: {
+            "description": f"The {what} placed.",
+            "links": {
+                name: {"operationId": name, "parameters": {parameter: "$response.body#/id"}}
+                for name in operations
+            },
+        }
+    }
+
+
 _CONFLICT = {409: _problem("The state forbids it now: measuring, or not measuring.")}
 
 
@@ -414,6 +430,17 @@ def create_app(
     async def invalid(request: Request, error: RtcorrError) -> JSONResponse:
         return JSONResponse({"detail": _detail(error)}, status_code=422)
 
+    @app.exception_handler(StarletteHTTPException)
+    async def http_refused(request: Request, error: StarletteHTTPException) -> Response:
+        headers = dict(error.headers or {})
+        if error.status_code == 405:
+            # Starlette's Allow names the methods of one route; a path has a route per
+            # method here: all of them.
+            headers["Allow"] = ", ".join(_methods(app, request.url.path))
+        return JSONResponse(
+            {"detail": error.detail}, status_code=error.status_code, headers=headers
+        )
+
     @app.exception_handler(RequestValidationError)
     async def unfit(request: Request, error: RequestValidationError) -> JSONResponse:
         # FastAPI's own answer echoes the whole input (a 100 MB name, a 100 MB answer).
@@ -480,17 +507,33 @@ def create_app(
         """List the points: id, name, x, y (px)."""
         return controller.points()
 
-    @app.post("/api/points", tags=["gauges"], status_code=201, responses=_CONFLICT)
+    @app.post(
+        "/api/points",
+        tags=["gauges"],
+        status_code=201,
+        responses=_CONFLICT
+        | _links("point", "point_id", ("update_point", "delete_point", "point_quality")),
+    )
     def add_point(body: PointIn) -> dict[str, Any]:
         """Place a tracked point; its N × N subset must fit in the frame."""
         return controller.add_point(body.x, body.y, body.name)
 
-    @app.patch("/api/points/{point_id}", tags=["gauges"], responses=_NOT_FOUND | _CONFLICT)
+    @app.patch(
+        "/api/points/{point_id}",
+        tags=["gauges"],
+        responses=_NOT_FOUND | _CONFLICT,
+        operation_id="update_point",
+    )
     def update_point(point_id: str, body: PointPatch) -> dict[str, Any]:
         """Rename or move a point."""
         return controller.update_point(point_id, name=body.name, x=body.x, y=body.y)
 
-    @app.delete("/api/points/{point_id}", tags=["gauges"], responses=_NOT_FOUND | _CONFLICT)
+    @app.delete(
+        "/api/points/{point_id}",
+        tags=["gauges"],
+        responses=_NOT_FOUND | _CONFLICT,
+        operation_id="delete_point",
+    )
     def delete_point(point_id: str) -> dict[str, Any]:
         """Delete a point and the extensometers that end at it; says which went."""
         return controller.delete_point(point_id)
@@ -499,6 +542,7 @@ def create_app(
         "/api/points/{point_id}/quality",
         tags=["set-up"],
         responses=_NOT_FOUND | _CONFLICT | {503: _problem("No frame yet.")},
+        operation_id="point_quality",
     )
     async def point_quality(point_id: str) -> dict[str, Any]:
         """Assess the pattern of the point's subset: MIG, entropy, uniqueness, noise floor."""
@@ -512,19 +556,34 @@ def create_app(
         return controller.extensometers()
 
     @app.post(
-        "/api/extensometers", tags=["gauges"], status_code=201, responses=_NOT_FOUND | _CONFLICT
+        "/api/extensometers",
+        tags=["gauges"],
+        status_code=201,
+        responses=_NOT_FOUND
+        | _CONFLICT
+        | _links("extensometer", "gauge_id", ("update_extensometer", "delete_extensometer")),
     )
     def add_extensometer(body: ExtensometerIn) -> dict[str, Any]:
         """Place an extensometer between two points (ids, or positions for new points)."""
         ends = [e if isinstance(e, str) else (e.x, e.y) for e in (body.a, body.b)]
         return controller.add_extensometer(ends[0], ends[1], body.name)
 
-    @app.patch("/api/extensometers/{gauge_id}", tags=["gauges"], responses=_NOT_FOUND | _CONFLICT)
+    @app.patch(
+        "/api/extensometers/{gauge_id}",
+        tags=["gauges"],
+        responses=_NOT_FOUND | _CONFLICT,
+        operation_id="update_extensometer",
+    )
     def update_extensometer(gauge_id: str, body: ExtensometerPatch) -> dict[str, Any]:
         """Rename an extensometer."""
         return controller.update_extensometer(gauge_id, name=body.name)
 
-    @app.delete("/api/extensometers/{gauge_id}", tags=["gauges"], responses=_NOT_FOUND | _CONFLICT)
+    @app.delete(
+        "/api/extensometers/{gauge_id}",
+        tags=["gauges"],
+        responses=_NOT_FOUND | _CONFLICT,
+        operation_id="delete_extensometer",
+    )
     def delete_extensometer(gauge_id: str) -> dict[str, Any]:
         """Delete an extensometer; its points stay."""
         return controller.delete_extensometer(gauge_id)
@@ -563,7 +622,7 @@ def create_app(
     @app.get(
         "/api/config",
         tags=["settings"],
-        response_class=PlainTextResponse,
+        response_class=Response,
         responses={
             200: {
                 "content": {"application/toml": {"schema": {"type": "string"}}},
@@ -585,7 +644,10 @@ def create_app(
         openapi_extra={
             "requestBody": {
                 "required": True,
-                "content": {"application/toml": {"schema": {"type": "string"}}},
+                "content": {
+                    "application/toml": {"schema": {"type": "string"}},
+                    "text/plain": {"schema": {"type": "string"}},
+                },
             }
         },
     )
@@ -814,6 +876,16 @@ def _samples_text(controller: Controller, since: int, most: int, reset: bool) ->
     batch = controller.samples(since, most=most, values=limits.HISTORY_VALUES)
     batch.update(type="samples", reset=reset)
     return batch["count"], json.dumps(batch)
+
+
+def _methods(app: FastAPI, path: str) -> list[str]:
+    """Return the methods the app's routes take at `path` (HEAD with GET)."""
+    methods: set[str] = set()
+    for route in app.router.routes:
+        regex = getattr(route, "path_regex", None)
+        if regex is not None and regex.match(path) and getattr(route, "methods", None):
+            methods |= set(route.methods)
+    return sorted(methods)
 
 
 def _reason(text: str) -> str:
