@@ -17,7 +17,8 @@ Markers are HTML comments on the lines right before a block's opening fence, one
     <!-- doc-test: env NAME=VALUE ... (why) -->    run the block with these variables
     <!-- doc-test: needs MODULE ... -->            skipped without them (failed under CI)
     <!-- doc-test: output follows -->             the next block is its output, exactly;
-                                                   a line ``...`` stands for any lines
+                                                   a line ``...`` stands for any lines,
+                                                   ``...`` in a line for any text
 
 A block that reads ``../shared/data`` is skipped without it, and fails under ``CI=true``,
 as the other tests on real data do. Every fence must name its language (``text`` for
@@ -191,9 +192,11 @@ def written(block: Block) -> list[str]:
 
 
 def _matches(expected: str, got: str) -> bool:
-    """Whether `got` is `expected`, line for line, a line ``...`` standing for any lines."""
+    """Whether `got` is `expected` line for line (a line ``...``: any lines; in a line: text)."""
     pattern = "".join(
-        r"(?:.*\n)*?" if line.strip() == "..." else re.escape(line.rstrip()) + r"\n"
+        r"(?:.*\n)*?"
+        if line.strip() == "..."
+        else ".*?".join(re.escape(part) for part in line.rstrip().split("...")) + r"\n"
         for line in expected.splitlines()
     )
     text = "".join(line.rstrip() + "\n" for line in got.splitlines())
@@ -328,6 +331,8 @@ def test_output_matching() -> None:
     assert _matches("a\n...\nz\n", "a\nz\n")
     assert not _matches("a\nb\n", "a\nb\nc\n")
     assert not _matches("a\n  b\n", "a\nb\n")
+    assert _matches("x  1.0 ...\n", "x  1.0 +0.3 +0.2\n")
+    assert not _matches("x  1.0 ...\n", "x  1.1 +0.3\n")
 
 
 @pytest.mark.parametrize("block", SHELL_BLOCKS, ids=lambda block: block.name)
