@@ -16,6 +16,8 @@ Markers are HTML comments on the lines right before a block's opening fence, one
     <!-- doc-test: file NAME -->                   write this (TOML, ...) block as NAME
     <!-- doc-test: env NAME=VALUE ... (why) -->    run the block with these variables
     <!-- doc-test: needs MODULE ... -->            skipped without them (failed under CI)
+    <!-- doc-test: same as docs/PAGE.md -->        the same commands as a block there, which
+                                                   runs them: checked to be the same, not run
     <!-- doc-test: output follows -->             the next block is its output, exactly;
                                                    a line ``...`` stands for any lines,
                                                    ``...`` in a line for any text
@@ -48,7 +50,7 @@ SHARED = ROOT.parent / "shared"
 _FENCE = re.compile(r"^(?P<indent>[ \t]*)(?P<fence>`{3,}|~{3,})(?P<info>[^`]*)$")
 _MARKER = re.compile(r"^\s*<!--\s*doc-test:\s*(?P<body>.*?)\s*-->\s*$")
 _REASON = re.compile(r"\((?P<reason>[^()]+)\)\s*$")
-_KEYWORDS = ("skip", "writes", "file", "env", "needs", "output")
+_KEYWORDS = ("skip", "writes", "file", "env", "needs", "output", "same")
 # Options of rtcorr's verbs whose value is a path the command writes.
 _WRITTEN = ("--out", "-o", "--plot")
 
@@ -68,6 +70,7 @@ class Block:
     env: dict[str, str] = field(default_factory=dict)
     needs: list[str] = field(default_factory=list)
     output: Block | None = None
+    same_as: str | None = None
 
     @property
     def name(self) -> str:
@@ -100,6 +103,8 @@ def _directive(block: Block, body: str, problems: list[str]) -> bool:
             block.env[name] = value
     elif keyword == "needs" and rest:
         block.needs.extend(rest.split())
+    elif keyword == "same" and rest.startswith("as ") and len(rest.split()) == 2:
+        block.same_as = rest.split()[1]
     elif keyword == "output" and rest == "follows":
         return True
     else:
@@ -237,7 +242,8 @@ class Page:
         for earlier in self.blocks:
             if earlier.line >= block.line:
                 break
-            if earlier.line not in self.runs and earlier.skip is None and _ready(earlier):
+            runs = earlier.skip is None and earlier.same_as is None and _ready(earlier)
+            if earlier.line not in self.runs and runs:
                 self.runs[earlier.line] = self._run(earlier)
         if block.line not in self.runs:
             self.runs[block.line] = self._run(block)
@@ -341,6 +347,19 @@ def test_command_block_runs_and_writes_what_it_says(
 ) -> None:
     if block.skip is not None:
         pytest.skip(f"marked in the page: {block.skip}")
+    if block.same_as is not None:
+        twins = [
+            other
+            for other in SHELL_BLOCKS
+            if other.page == ROOT / block.same_as and other.text == block.text
+        ]
+        assert twins, f"{block.name}: no block of {block.same_as} has the same commands"
+        assert twins[0].skip is None, f"{block.name}: its twin {twins[0].name} does not run"
+        assert set(written(block)) <= set(written(twins[0])), (
+            f"{block.name} says it writes {written(block)}; {twins[0].name} checks only "
+            f"{written(twins[0])}"
+        )
+        pytest.skip(f"the same commands as {twins[0].name}, which runs them")
     for name in block.needs:
         if importlib.util.find_spec(name) is None:
             _missing(f"{block.name} needs the module {name!r}, which is not installed")
