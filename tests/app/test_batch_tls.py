@@ -176,3 +176,26 @@ def test_a_bad_security_spec_is_refused(recording, tmp_path: Path, spec: str, me
     assert message in done.output
     local = _batch(recording, tmp_path / "none", config, "--scheduler-security", spec)
     assert local.exit_code == 2
+
+
+def test_batch_over_a_tls_cluster_with_dasks_own_configuration(
+    recording, cluster, tls, tmp_path: Path
+) -> None:
+    import dask
+
+    config = tmp_path / "config.toml"
+    config.write_text(CONFIG)
+    refused = _batch(recording, tmp_path / "none", config, "--scheduler", cluster,
+                     "--scheduler-security", "dask-config")  # fmt: skip
+    assert refused.exit_code == 2
+    assert "has no TLS" in refused.output
+    settings = {
+        "distributed.comm.tls.ca-file": str(tls["ca"]),
+        "distributed.comm.tls.client.cert": str(tls["cert"]),
+        "distributed.comm.tls.client.key": str(tls["key"]),
+    }
+    with dask.config.set(settings):
+        done = _batch(recording, tmp_path / "tls", config, "--scheduler", cluster,
+                      "--scheduler-security", "dask-config")  # fmt: skip
+    assert done.exit_code == 0, done.output
+    assert len(read_results(tmp_path / "tls")) == FRAMES
