@@ -731,6 +731,16 @@ def loads_config(text: str) -> MeasurementConfig:
         As `load_config`, without the file's name; also for arrays or tables nested too
         deeply for the parser (hundreds of levels: no configuration has more than three).
     """
+    # Parsing 10⁵ tables takes tomllib half a minute: a text with more than a
+    # configuration may hold is refused before. Each point and extensometer is a table,
+    # [[points]] or inline {...}; counting them so takes milliseconds (a regular
+    # expression would hold the interpreter for seconds on 4 MB).
+    tables = text.count("[[") + text.count("{")
+    if tables > MAX_POINTS + MAX_EXTENSOMETERS + 16:
+        raise ConfigError(
+            f"{tables} tables: a configuration holds at most {MAX_POINTS} points and "
+            f"{MAX_EXTENSOMETERS} extensometers"
+        )
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as error:
