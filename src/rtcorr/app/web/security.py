@@ -80,6 +80,8 @@ _HEADERS = [
 _CHANGES = frozenset({"POST", "PUT", "PATCH", "DELETE"})
 #: Routes whose body is not JSON: (method, path) → the media types taken.
 _OTHER_BODIES = {("PUT", "/api/config"): ("application/toml", "text/plain", "text/x-toml")}
+#: Host and Origin values a guard remembers its answer for (then it starts again).
+_REMEMBERED = 256
 _LOOPBACK_NAMES = frozenset({"localhost", "localhost.localdomain", "ip6-localhost"})
 
 
@@ -230,6 +232,18 @@ class SiteGuard:
         self.app = app
         self.hosts = frozenset(h.lower() for h in hosts)
         self.any_ip = any_ip
+        # Host and Origin values seen, judged once (parsing them costs ~50 µs a request).
+        self._hosts: dict[str, tuple[str, int | None] | None] = {}
+        self._origins: dict[tuple[str, str], bool] = {}
+
+    def _served(self, raw: str) -> tuple[str, int | None] | None:
+        """Return the (host, port) of a ``Host`` value if served, else None; remembered."""
+        if raw not in self._hosts:
+            if len(self._hosts) > _REMEMBERED:
+                self._hosts.clear()
+            host = _split_host(raw)
+            self._hosts[raw] = host if host is not None and self._host_ok(host[0]) else None
+        return self._hosts[raw]
 
     def _host_ok(self, host: str) -> bool:
         if _is_ip(host):
@@ -240,8 +254,8 @@ class SiteGuard:
         raw_host = headers.get(b"host")
         if raw_host is None:
             return 400, "a Host header is required"
-        host = _split_host(raw_host)
-        if host is None or not self._host_ok(host[0]):
+        host = self._served(raw_host)
+        if host is None:
             return 400, (
                 f"this server does not serve the host {raw_host[:60]!r}: open it by the "
                 "address rtcorr gui printed (a reverse proxy's name must be allowed with "
@@ -250,7 +264,7 @@ class SiteGuard:
         websocket = scope["type"] == "websocket"
         method = scope.get("method", "GET")
         origin = headers.get(b"origin")
-        if origin is not None and not self._same_origin(origin, host):
+        if origin is not None and not self._same(origin, raw_host, host):
             return 403, f"a request from another site's page ({origin[:60]!r}) is refused"
         if websocket or method in _CHANGES:
             site = headers.get(b"sec-fetch-site", "same-origin")
@@ -265,6 +279,14 @@ class SiteGuard:
                 if media not in taken:
                     return 415, (f"{method} {path} takes {' or '.join(taken)}, not {media[:40]!r}")
         return None
+
+    def _same(self, origin: str, raw_host: str, host: tuple[str, int | None]) -> bool:
+        key = (origin, raw_host)
+        if key not in self._origins:
+            if len(self._origins) > _REMEMBERED:
+                self._origins.clear()
+            self._origins[key] = self._same_origin(origin, host)
+        return self._origins[key]
 
     @staticmethod
     def _same_origin(origin: str, host: tuple[str, int | None]) -> bool:
