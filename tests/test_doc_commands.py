@@ -49,7 +49,7 @@ SHARED = ROOT.parent / "shared"
 
 _FENCE = re.compile(r"^(?P<indent>[ \t]*)(?P<fence>`{3,}|~{3,})(?P<info>[^`]*)$")
 _MARKER = re.compile(r"^\s*<!--\s*doc-test:\s*(?P<body>.*?)\s*-->\s*$")
-_REASON = re.compile(r"\((?P<reason>[^()]+)\)\s*$")
+_REASON = re.compile(r"\((?P<reason>.+)\)\s*$")
 _KEYWORDS = ("skip", "writes", "file", "env", "needs", "output", "same")
 # Options of rtcorr's verbs whose value is a path the command writes.
 _WRITTEN = ("--out", "-o", "--plot")
@@ -329,6 +329,32 @@ def test_written_paths_come_from_the_options_and_the_marker() -> None:
     console = Block(Path("x.md"), 1, "console", "$ rtcorr synth -o s \\\n  --frames 2\nwrote 2\n")
     assert _commands(console) == "rtcorr synth -o s \\\n  --frames 2\n"
     assert written(console) == ["s"]
+
+
+def test_markers_parse(tmp_path: Path) -> None:
+    page = tmp_path / "page.md"
+    page.write_text(
+        "<!-- doc-test: skip (needs a camera (pylon)) -->\n```bash\nrtcorr gui\n```\n\n"
+        "<!-- doc-test: env A=1 B=x=y (an emulator) -->\n<!-- doc-test: needs cv2 -->\n"
+        "<!-- doc-test: output follows -->\n```sh\necho 1\n```\n\n```text\n1\n```\n\n"
+        "  <!-- doc-test: file c.toml -->\n  ```toml\n  a = 1\n  ```\n\n"
+        "<!-- doc-test: skip -->\n```bash\nx\n```\n"
+        "<!-- doc-test: sometimes -->\n```bash\nx\n```\n"
+        "<!-- doc-test: writes a -->\n\n```bash\nx\n```\n",
+        encoding="utf-8",
+    )
+    blocks, problems = parse(page)
+    gui, echo, output, toml, *_ = blocks
+    assert gui.skip == "needs a camera (pylon)"
+    assert echo.env == {"A": "1", "B": "x=y"}
+    assert echo.needs == ["cv2"]
+    assert echo.output is output
+    assert output.text == "1\n"
+    assert (toml.file, toml.text, toml.line) == ("c.toml", "a = 1\n", 18)
+    assert len(problems) == 3
+    assert "say why" in problems[0]
+    assert "not a marker" in problems[1]
+    assert "right before a block" in problems[2]
 
 
 def test_output_matching() -> None:
