@@ -88,7 +88,10 @@ def recording(tmp_path_factory: pytest.TempPathFactory) -> str:
 @pytest.fixture(scope="module")
 def cluster(tls: dict[str, Path]):
     """``dask scheduler`` and ``dask worker`` speaking TLS only; yields the address."""
-    pytest.importorskip("distributed")
+    try:
+        import distributed  # noqa: F401
+    except ImportError:
+        _missing("a Dask cluster needs dask.distributed: install the 'dynamics' extra")
     dask = str(Path(sys.executable).with_name("dask"))
     port = _free_port()
     address = f"tls://127.0.0.1:{port}"
