@@ -277,13 +277,14 @@ def test_sigterm_ends_the_running_measurement_properly(tmp_path: Path, web_extra
             found = re.search(r"open (http://\S+/)\?token=(\S+)", line)
             url = found.group(1) if found else None
         # rtcorr gui made a token (printed in the address): a script sends it as a header.
-        api = httpx.Client(base_url=url, headers={"Authorization": f"Bearer {found.group(2)}"})
-        api.post("api/points", json={"name": "a", "x": 200, "y": 240}).raise_for_status()
-        api.post("api/measurement/start").raise_for_status()
-        deadline = time.monotonic() + 20
-        while api.get("api/measurement").json()["frames"] < 10:
-            assert time.monotonic() < deadline, "no frames measured"
-            time.sleep(0.1)
+        token = {"Authorization": f"Bearer {found.group(2)}"}
+        with httpx.Client(base_url=url, headers=token) as api:
+            api.post("api/points", json={"name": "a", "x": 200, "y": 240}).raise_for_status()
+            api.post("api/measurement/start").raise_for_status()
+            deadline = time.monotonic() + 20
+            while api.get("api/measurement").json()["frames"] < 10:
+                assert time.monotonic() < deadline, "no frames measured"
+                time.sleep(0.1)
         process.send_signal(signal.SIGTERM)
         assert process.wait(timeout=20) == 0
     finally:

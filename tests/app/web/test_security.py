@@ -78,11 +78,12 @@ def test_a_rebinding_host_is_refused(server) -> None:
     # The WebSocket too: a rebound name with its own (matching) Origin.
     import socket
 
-    status = _ws_refused(
-        f"ws://attacker.example:{port}/ws",
-        sock=socket.create_connection(("127.0.0.1", port)),
-        origin=f"http://attacker.example:{port}",
-    )
+    with socket.create_connection(("127.0.0.1", port)) as connection:
+        status = _ws_refused(
+            f"ws://attacker.example:{port}/ws",
+            sock=connection,
+            origin=f"http://attacker.example:{port}",
+        )
     assert status == 403
 
 
