@@ -30,6 +30,7 @@ test: lint  ## everything: lint, then the whole test suite with doctests
 bench: install  ## speed and accuracy against scikit-image, in the same run
 	$(BIN)/python benchmarks/bench_registration.py
 	$(BIN)/python benchmarks/bench_accuracy.py
+	$(BIN)/python benchmarks/bench_robustness.py --quick
 	$(BIN)/python benchmarks/bench_measure.py
 	$(BIN)/python benchmarks/bench_pattern.py
 	$(BIN)/python benchmarks/bench_stretch.py

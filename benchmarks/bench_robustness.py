@@ -15,7 +15,9 @@ one frame, as after a knock. It prints, for rtcorr's :class:`rtcorr.Tracker`:
 and, as the reference in the same run, the same subsets (cut at the points' fixed
 positions) registered by ``skimage.registration.phase_cross_correlation`` at
 ``upsample_factor=100``, which has no way to say "lost": its ``wrong`` count is every
-subset it does not get within 0.05 px.
+subset it does not get within 0.05 px (the plain method on subsets cut from a larger image
+is biased by a tenth of a pixel and more, see docs/registration.md), and ``> 0.5 px``
+those it gets wrong by more than half a pixel.
 """
 
 from __future__ import annotations
@@ -61,7 +63,7 @@ def _case(n: int, noise: float, jump: float, seed: int, *, skimage: bool) -> dic
         "wrong": int((~lost & (error > TOLERANCE)).sum()),
     }
     if skimage:
-        wrong = 0
+        wrong = far = 0
         for p in points:
             x0, y0 = int(p.x) - n // 2, int(p.y) - n // 2
             shift, _, _ = phase_cross_correlation(
@@ -71,8 +73,11 @@ def _case(n: int, noise: float, jump: float, seed: int, *, skimage: bool) -> dic
                 normalization=None,
             )
             # scikit-image returns (-v, -u).
-            wrong += int(np.hypot(-shift[1] - u, -shift[0] - v) > TOLERANCE)
+            off = float(np.hypot(-shift[1] - u, -shift[0] - v))
+            wrong += int(off > TOLERANCE)
+            far += int(off > 0.5)
         counts["skimage_wrong"] = wrong
+        counts["skimage_far"] = far
     return counts
 
 
@@ -83,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     seeds = range(1) if args.quick else range(3)
     print(
         f"{'N':>3} {'σ':>3} {'jump px':>8} {'points':>7} {'right':>6} {'lost':>5} "
-        f"{'wrong':>6} {'found %':>8} {'skimage wrong':>14}"
+        f"{'wrong':>6} {'found %':>8} {'skimage wrong':>14} {'> 0.5 px':>9}"
     )
     total_wrong, worst_found = 0, 100.0
     for n in (32, 48, 64):
@@ -101,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(
                     f"{n:>3} {noise:>3.0f} {jump:>8.1f} {sums['points']:>7} {sums['right']:>6} "
                     f"{sums['lost']:>5} {sums['wrong']:>6} {found:>8.2f} "
-                    f"{sums['skimage_wrong']:>14}",
+                    f"{sums['skimage_wrong']:>14} {sums['skimage_far']:>9}",
                     flush=True,
                 )
     print(

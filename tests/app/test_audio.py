@@ -43,7 +43,10 @@ def test_two_tones_come_out_within_one_bin(two_tones) -> None:
     found = _frequencies(text)
     assert found[0] == pytest.approx(440.0, abs=BIN)
     assert found[1] == pytest.approx(1000.0, abs=BIN)
-    assert "direction of largest motion (+0.000, +1.000)" in text
+    dx, dy = map(float, re.search(r"largest motion \(([-+.\d]+), ([-+.\d]+)\)", text).groups())
+    # Along y, its sign kept; the noise of u (±0.01 px on the 1/κ grid) tilts it a little.
+    assert abs(dx) <= 0.005
+    assert dy == pytest.approx(1.0, abs=1e-4)
     # The same from the file as written.
     sound, rate = soundfile.read(folder / "tones.wav")
     freqs, _ = peak_frequencies(sound, rate, 2)

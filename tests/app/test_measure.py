@@ -415,4 +415,7 @@ def test_the_real_phantom_cine_measures(shared_data: Path, tmp_path: Path) -> No
     assert len(results) == 235
     assert np.all(np.diff(results.time) > 0)
     np.testing.assert_allclose(np.median(np.diff(results.time)), 0.01, rtol=1e-6)
-    assert np.isfinite(results["a_u"]).mean() > 0.9
+    # A beam seen side-on: its texture fixes v, not u (the tracker's window share along
+    # x is some 0.9), so u is NaN rather than walked (it walked to -55 px before).
+    assert np.isfinite(results["a_v"]).mean() > 0.9
+    assert np.isnan(results["a_u"]).all()

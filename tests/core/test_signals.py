@@ -45,7 +45,12 @@ def test_principal_direction_sign_and_nans() -> None:
     u, v = -0.8 * s, 0.6 * s
     u[::7] = np.nan  # ignored
     dx, dy = principal_direction(u, v)
-    assert (dx, dy) == pytest.approx((0.8, -0.6), abs=1e-9)  # dx >= 0 by convention
+    assert (dx, dy) == pytest.approx((0.8, -0.6), abs=1e-9)  # within 90° of 30° below x
+    assert principal_direction(-0.6 * s, 0.8 * s) == pytest.approx((0.6, -0.8), abs=1e-9)
+    # Near an axis or a diagonal, the sign does not follow the side noise tilts it to.
+    for tilt in (-0.001, 0.001):
+        assert principal_direction(tilt * s, s)[1] == pytest.approx(1.0, abs=1e-5)
+        assert principal_direction(s, (-1 + tilt) * s)[0] > 0
     assert principal_direction(np.zeros(10), s[:10]) == pytest.approx((0.0, 1.0))
     assert principal_direction(-s[:10] * 0, np.full(10, 3.0)) == (1.0, 0.0)  # still
 

@@ -395,21 +395,21 @@ def test_subsets_leaving_the_frame_are_measured_on_the_part_inside() -> None:
 
 
 def test_a_subset_mostly_out_of_the_frame_is_lost_with_its_reason() -> None:
-    # Followed frame by frame up and out of the frame: measured while half of the
-    # subset is inside, then lost as out of the frame.
+    # Followed frame by frame up and out of the frame: measured on a window shrunk on
+    # both sides while it is at least 0.4 N, then lost as out of the frame.
     reference = Specimen(SHAPE, seed=6).reference()
     tracker = Tracker(reference, [Point("top", 200, 16), Point("mid", 200, 180)], subset=32)
-    for v in (-2.0, -5.0, -8.0, -11.0, -14.0, -16.0):
+    for v in (-2.0, -4.0, -6.0, -8.0, -9.0):
         frame = Specimen(SHAPE, seed=6, motions=[Translation(u=0.0, v=v)]).frame(1)
         sample = tracker.update(frame)
         assert abs(sample.v[0] - v) < 0.01
         assert abs(sample.v[1] - v) < 0.01
-    frame = Specimen(SHAPE, seed=6, motions=[Translation(u=0.0, v=-18.0)]).frame(1)
+    frame = Specimen(SHAPE, seed=6, motions=[Translation(u=0.0, v=-11.0)]).frame(1)
     with pytest.warns(DegenerateSubsetWarning, match=r"lost top .*subset out of the frame"):
         sample = tracker.update(frame)
     assert np.isnan(sample.v[0])
     assert sample.status[0] & PointStatus.OUTSIDE
-    assert abs(sample.v[1] + 18.0) < 0.01
+    assert abs(sample.v[1] + 11.0) < 0.01
 
 
 def _stripes(shape, noise_seed, v=0.0):
@@ -474,3 +474,21 @@ def test_photron_frame_by_frame_in_a_block_and_cold_agree(shared_data) -> None:
     flagged = np.array([s.status & PointStatus.U_UNCONSTRAINED for s in singles]) != 0
     np.testing.assert_array_equal(flagged, np.isnan(u))
     assert np.isfinite([s.v for s in singles]).all()
+
+
+@pytest.mark.data
+def test_dic_challenge_top_row_is_measured_as_it_leaves_the_frame(dic_challenge) -> None:
+    # Sample 15 moves its top rows up by 9.57 px: the subsets of a grid's top row
+    # leave the image, and are measured on the part inside.
+    import tifffile
+
+    reference = tifffile.imread(dic_challenge / "Reference.tif")
+    current = tifffile.imread(dic_challenge / "P200_K50_N2.tif")
+    commanded = np.loadtxt(dic_challenge / "command.csv", delimiter=",")[0, 1]
+    # The top row half a subset from the edge: its subsets leave the frame by 9.6 px.
+    points = [Point(f"r{y}c{x}", x, y) for y in (24.0, 72.0) for x in range(100, 1901, 100)]
+    sample = Tracker(reference, points, subset=48, upsample=100).update(current)
+    top = np.array([p.y == 24.0 for p in points])
+    assert np.isfinite(sample.v[top]).all()
+    assert (sample.status[top] == PointStatus.EDGE).all()
+    np.testing.assert_allclose(sample.v[top], commanded, atol=0.02)

@@ -107,6 +107,10 @@ def _signal(values: npt.ArrayLike) -> FloatArray:
     return array
 
 
+#: The direction of largest motion is turned to within 90° of this one (30° below x).
+_SIGN_REFERENCE = (math.cos(math.radians(30.0)), math.sin(math.radians(30.0)))
+
+
 def principal_direction(u: npt.ArrayLike, v: npt.ArrayLike) -> tuple[float, float]:
     """Return the unit vector of largest motion of a displacement history.
 
@@ -123,9 +127,11 @@ def principal_direction(u: npt.ArrayLike, v: npt.ArrayLike) -> tuple[float, floa
     Returns
     -------
     dx, dy : float
-        The direction, ``dx**2 + dy**2 == 1``. Its sign is fixed so that ``dx > 0``, or
-        ``dy > 0`` for a motion exactly along ``y``. A still history (no motion at all)
-        gives ``(1.0, 0.0)``.
+        The direction, ``dx**2 + dy**2 == 1``. Its sign is fixed so that it lies within
+        90° of ``(cos 30°, sin 30°)`` (right and a little down): a motion along x, along y
+        or along either diagonal keeps its sign, and a sound its polarity, whichever side
+        the noise tilts it (the sign turns over only near -60° and 120°). A still
+        history (no motion at all) gives ``(1.0, 0.0)``.
 
     Raises
     ------
@@ -154,7 +160,7 @@ def principal_direction(u: npt.ArrayLike, v: npt.ArrayLike) -> tuple[float, floa
         return 1.0, 0.0
     _, vectors = np.linalg.eigh(covariance)
     dx, dy = (float(c) for c in vectors[:, -1])  # eigh sorts eigenvalues ascending
-    if dx < 0 or (dx == 0 and dy < 0):
+    if dx * _SIGN_REFERENCE[0] + dy * _SIGN_REFERENCE[1] < 0:
         dx, dy = -dx, -dy
     norm = math.hypot(dx, dy)
     return dx / norm + 0.0, dy / norm + 0.0

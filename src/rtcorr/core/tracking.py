@@ -24,6 +24,25 @@ a loss) or that lands further than a pixel from it, or with a clearly lower corr
 (a knock, a jump), is searched for afresh: the current subset is cut at its start
 position and the integer peak of the correlation places the window of the first pass.
 
+The prediction chooses where to look, never what is reported. A pass whose window sits
+``e`` px off the pattern moves the estimate by ``A e``, where the 2 × 2 matrix ``A`` of
+each reference subset is measured once (`Tracker._measure_shares`); each pass is
+extrapolated to the fixed point with ``(I - A)^-1``, so the answer is the same from any
+start: frame by frame, in a block, or cold. An element of ``A`` near 1 means the window,
+not the pattern, decides the estimate along that axis (a texture that does not vary
+along it): that component is NaN (:class:`PointStatus`), and the subset is held still
+along it.
+
+Never a wrong number as a good one
+----------------------------------
+A point searched for afresh that does not settle, or correlates below `_CONFIDENT`, is
+searched for again over a region reaching N/2 around its start with the zero-normalised
+correlation (so that a jump of a third of the subset is found), keeps the better result,
+and is lost when no peak there is clearly above the others. A subset that leaves the
+frame by up to 0.3 N is measured on a window shrunk by as much on both sides, the
+reference's alike, so still centred on the point. ``Sample.status`` says, per point,
+which of these happened.
+
 A subset measures a translation: under a displacement gradient it reports the
 displacement averaged over its texture (thesis 6.1.1), whose centroid lies within a pixel
 or two of the point for N = 64; the error is about the gradient times that distance
@@ -109,14 +128,16 @@ _WARM_DROP = 0.1
 _WINDOW_SHARE_LIMIT = 0.75
 #: Window shift (px) at which a subset's window share is measured.
 _SHARE_PROBE = 0.25
-#: A point whose error left after its passes is still above this (px) has not settled
-#: on a peak: it is searched for again over a wider region, then lost.
+#: A point whose error left after its passes is still above this (px), or above a tenth
+#: of 1/κ, has not settled on a peak: it is searched for again over a wider region,
+#: then lost.
 _UNSETTLED = 0.01
 #: A wider search looks this fraction of N around the start, in every direction.
 _SEARCH_REACH = 0.5
-#: A subset at the frame's edge is measured on the part inside while that part is at
-#: least this fraction of N along each axis.
-_EDGE_LEAST = 0.5
+#: A subset at the frame's edge is measured on a window shrunk on both sides while that
+#: window is at least this fraction of N along each axis (the subset left the frame by
+#: at most 0.3 N).
+_EDGE_LEAST = 0.4
 #: Most passes for a subset at the edge (its window is not accelerated).
 _EDGE_PASSES = 8
 
@@ -147,7 +168,7 @@ class PointStatus(enum.IntFlag):
     OK = 0
     #: The correlation is below ``min_quality``.
     LOW_QUALITY = 1
-    #: Less than half the subset is inside the frame along an axis.
+    #: The subset left the frame by more than 0.3 N along an axis.
     OUTSIDE = 2
     #: The current subset is featureless, saturated or not finite.
     DEGENERATE = 4
@@ -1018,12 +1039,12 @@ class Tracker:
     ) -> tuple[Float, Float, NDArray[np.bool_]]:
         """Measure subsets that leave the frame on the part of them still inside.
 
-        Both windows are shrunk to the part of the subset whose material is inside the
-        current frame, the reference's and the current's alike, so that they still
-        cover the same material: a shrunk window is the same continuous function moved
-        with the pattern, and the estimate keeps the accuracy of a whole one, with the
-        noise of a smaller subset. Returns the estimates, the qualities, and which have
-        less than `_EDGE_LEAST` of the subset left along an axis.
+        Both windows are shrunk, by as much on each side, to what of the subset is still
+        inside the current frame, the reference's and the current's alike, so that they
+        cover the same material centred on the point: a shrunk window is the same
+        continuous function moved with the pattern, and the estimate is that of a
+        smaller subset. Returns the estimates, the qualities, and which are left with a
+        window below `_EDGE_LEAST` N along an axis.
         """
         n, basis = self.subset, self._basis
         reference = self._centre[points]
@@ -1037,8 +1058,11 @@ class Tracker:
             placed = centre - reference
             fraction = estimate - placed
             start = base + fraction  # where the whole window's support would start
-            lower = np.maximum(0.0, -start)
-            length = np.minimum(float(n), n - start) - lower
+            # Shrunk by as much on both sides, so that the window stays centred on the
+            # point: a translation measured over a smaller subset, not over the side of
+            # it left inside, whose centre would move off the point under a gradient.
+            lower = np.maximum(np.maximum(0.0, -start), start)
+            length = n - 2.0 * lower
             outside = np.asarray(~(length >= _EDGE_LEAST * n).all(axis=1))
             length = np.maximum(length, 1.0)
             current = cut(rows, centre, None)
@@ -1161,11 +1185,13 @@ class Tracker:
         """
         points = self._rows(None, frames)
         rho = self._contraction
+        # The passes aim at a tenth of 1/κ: an integer result (κ = 1) settles at 0.1 px.
+        unsettled_above = max(_UNSETTLED, 0.1 / self.upsample)
         if not (state.inside.all() and (quality >= self.min_quality).all()):
             # The rows below overwrite the FFT's output, which the spectra may still be.
             state = dataclasses.replace(state, spectra=state.spectra.copy())
         change = np.zeros(len(points)) if state.change is None else state.change
-        unsettled = ~(np.nan_to_num(change, nan=np.inf) * rho <= _UNSETTLED)
+        unsettled = ~(np.nan_to_num(change, nan=np.inf) * rho <= unsettled_above)
         inside = state.inside
         doubtful = ~(quality >= self.min_quality)
         doubtful |= (
@@ -1201,7 +1227,7 @@ class Tracker:
             assert sub.change is not None  # a forced pass was made
             # The wider search's result stands where it settled as well or better.
             better = (
-                (~(np.nan_to_num(sub.change, nan=np.inf) * rho > _UNSETTLED))
+                (~(np.nan_to_num(sub.change, nan=np.inf) * rho > unsettled_above))
                 & (again >= np.where(unsettled[retry], -np.inf, quality[retry]))
                 & sub.inside
             )
@@ -1210,7 +1236,7 @@ class Tracker:
             quality = quality.copy()
             quality[keep] = again[better]
             change = state.change if state.change is not None else change
-            unsettled = ~(np.nan_to_num(change, nan=np.inf) * rho <= _UNSETTLED)
+            unsettled = ~(np.nan_to_num(change, nan=np.inf) * rho <= unsettled_above)
             inside = state.inside
         status = np.zeros(len(points), dtype=np.uint8)
         edge = np.flatnonzero(~inside & ~bad)
