@@ -250,9 +250,7 @@ class Session:
                 summary.seconds = time.monotonic() - started
                 summary.status = status
                 summary.dropped_frames = self.source.dropped_frames
-                recorder.close(
-                    status=status, error=failure, meta=self._end(thermometer, summary)
-                )
+                recorder.close(status=status, error=failure, meta=self._end(thermometer, summary))
                 self.source.close()
         return summary
 

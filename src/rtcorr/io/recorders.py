@@ -691,9 +691,7 @@ class ResultsRecorder:
         return f"<ResultsRecorder {os.fspath(self.folder)!r}, {self.rows} rows, {state}>"
 
 
-def close_abandoned(
-    folder: str | os.PathLike[str], *, error: str, status: str = "failed"
-) -> bool:
+def close_abandoned(folder: str | os.PathLike[str], *, error: str, status: str = "failed") -> bool:
     """Record the end of a measurement whose writer died (``kill -9``, a crash) in its folder.
 
     Whoever watched the writer's process, and saw it end without closing its recorder,

@@ -6,11 +6,13 @@ Against a real server (uvicorn on 127.0.0.1, port 0), with httpx and a websocket
 from __future__ import annotations
 
 import base64
+import contextlib
 import json
 import os
 import socket
 import threading
 import time
+from collections.abc import Iterable
 from pathlib import Path
 
 import pytest
@@ -195,40 +197,62 @@ def test_a_page_that_does_not_read_is_dropped(server, monkeypatch: pytest.Monkey
 # -- 2. bodies are limited, and bad input is not echoed -----------------------------------------
 
 
-def test_a_body_over_the_limit_gets_413_before_it_is_sent(server, http) -> None:
-    big = http.post(
-        "/api/points", content=b'{"x": 1, "name": "' + b"x" * (2 * 2**20) + b'"}',
-        headers={"Content-Type": "application/json"},
-    )  # fmt: skip
-    assert big.status_code == 413
-    assert "1 MiB" in big.json()["detail"]
-    # Only the header is sent: the answer comes at once, the gigabyte is never read.
-    sock = socket.create_connection(("127.0.0.1", server.port), timeout=5)
+def _raw(server, head: str, body: Iterable[bytes] = ()) -> str:
+    """Send a request's head (and what of `body` the server takes); return the answer."""
+    sock = socket.create_connection(("127.0.0.1", server.port), timeout=10)
+    answer = b""
     try:
-        sock.sendall(
-            f"PUT /api/config HTTP/1.1\r\nHost: 127.0.0.1:{server.port}\r\n"
-            "Content-Type: application/toml\r\nContent-Length: 1000000000\r\n\r\n".encode()
-        )
-        head = sock.recv(4096).decode("latin-1")
+        sock.sendall(head.encode())
+        with contextlib.suppress(OSError):  # the server answers, and closes, before the end
+            for chunk in body:
+                sock.sendall(chunk)
+        while chunk := sock.recv(65536):  # the server closes after its answer
+            answer += chunk
+    except ConnectionResetError:  # closed with our bytes unread: the answer may be lost
+        answer += b"(reset)"
     finally:
         sock.close()
-    assert head.startswith("HTTP/1.1 413")
+    return answer.decode("latin-1")
+
+
+def _head(server, method: str, path: str, media: str, length: int | None) -> str:
+    size = "Transfer-Encoding: chunked" if length is None else f"Content-Length: {length}"
+    return (
+        f"{method} {path} HTTP/1.1\r\nHost: 127.0.0.1:{server.port}\r\n"
+        f"Content-Type: {media}\r\n{size}\r\n\r\n"
+    )
+
+
+def test_a_body_over_the_limit_gets_413_before_it_is_sent(server, http) -> None:
+    # Only the head is sent: the answer comes at once, the body is never waited for.
+    for method, path, length, media, most in (
+        ("POST", "/api/points", 2**20 + 1, "application/json", "1 MiB"),
+        ("PUT", "/api/config", 4 * 2**20 + 1, "application/toml", "4 MiB"),
+        ("PUT", "/api/config", 10**9, "application/toml", "4 MiB"),
+    ):
+        answer = _raw(server, _head(server, method, path, media, length))
+        assert answer.startswith("HTTP/1.1 413"), answer[:200]
+        assert most in answer
+    # A body sent without its length (chunked) is read up to the limit only, then refused
+    # (413, or a reset where the client was still sending: the server does not wait).
+    chunk = b"x" * 65536
+    chunks = [b'10\r\n{"x": 1, "y": ""\r\n', *([b"10000\r\n" + chunk + b"\r\n"] * 40)]
+    answer = _raw(server, _head(server, "POST", "/api/points", "application/json", None), chunks)
+    assert answer.startswith(("HTTP/1.1 413", "(reset)")), answer[:200]
+    assert http.get("/api/points").json() == []
     # A config takes more than a JSON body, up to 4 MiB.
     config = "# " + "x" * (3 * 2**20) + '\n[[points]]\nname = "a"\nx = 160.0\ny = 120.0\n'
     loaded = http.put("/api/config", content=config, headers={"Content-Type": "application/toml"})
     assert loaded.status_code == 200
-    over = http.put(
-        "/api/config", content=config + "#" * 2**20, headers={"Content-Type": "application/toml"}
-    )
-    assert over.status_code == 413
+    assert http.post("/api/points", json={"x": 160, "y": 120, "name": "y" * 60}).status_code == 201
 
 
 @pytest.mark.parametrize(
     ("method", "path", "body"),
     [
-        ("post", "/api/points", {"x": 1.0, "y": 1.0, "name": "x" * 500_000}),
-        ("post", "/api/points", {"x": "9" * 500_000, "y": 1.0}),
-        ("post", "/api/points", {"x": 1.0, "y": 1.0, "x" * 500_000: 1}),
+        ("post", "/api/points", {"x": 160.0, "y": 120.0, "name": "x" * 500_000}),
+        ("post", "/api/points", {"x": "a" * 500_000, "y": 120.0}),
+        ("post", "/api/points", {"x": 160.0, "y": 120.0, "x" * 500_000: 1}),
         ("put", "/api/focus", {"roi": [[1.0] * 20_000] * 4}),
         ("patch", "/api/settings", {"project": "y" * 500_000}),
     ],
@@ -318,7 +342,7 @@ def test_a_deeply_nested_config_is_422(http) -> None:
     ("method", "path", "body"),
     [
         ("post", "/api/points", {"x": "160", "y": 120}),
-        ("post", "/api/points", {"x": True, "y": 120}),
+        ("patch", "/api/settings", {"save_frames": 1}),
         ("post", "/api/points", {"x": 160, "y": 120, "name": "p1\n"}),
         ("post", "/api/points", {"x": 160, "y": 120, "name": "a b"}),
         ("post", "/api/points", {"x": 160, "y": 120, "colour": "red"}),

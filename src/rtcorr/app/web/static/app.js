@@ -459,7 +459,8 @@ $("exaggeration").addEventListener("input", () => {
 // -- the list and the editor ------------------------------------------------------
 
 function measuring() {
-  return app.status && app.status.measurement.state === "measuring";
+  // "closing": stopped, its folder still being written; nothing may change meanwhile.
+  return app.status && ["measuring", "closing"].includes(app.status.measurement.state);
 }
 
 function select(target) {
@@ -703,7 +704,8 @@ function renderStatus(message) {
   app.status = message;
   const m = message.measurement;
   const state = m.state || "idle";
-  setText($("state"), state === "measuring" ? "measuring" : (m.status ? `idle (last: ${m.status})` : "idle"));
+  const busy = state === "measuring" || state === "closing";
+  setText($("state"), busy ? state : (m.status ? `idle (last: ${m.status})` : "idle"));
   if ($("state").className !== state) $("state").className = state;
   setText($("m-frames"), String(m.frames || 0));
   setText($("m-rate"), m.rate ? m.rate.toFixed(1) : (m.mean_rate ? m.mean_rate.toFixed(1) : "—"));
@@ -712,18 +714,18 @@ function renderStatus(message) {
   setText($("m-elapsed"), (m.elapsed_s || 0).toFixed(1));
   setText($("m-folder"), m.folder ? m.folder.split("/").slice(-2).join("/") : "");
   if ($("m-folder").title !== (m.folder || "")) $("m-folder").title = m.folder || "";
-  $("start").disabled = state === "measuring";
+  $("start").disabled = busy;
   $("stop").disabled = state !== "measuring";
   // Gauges and settings are fixed while measuring (the server refuses changes too).
   for (const id of ["ed-apply", "ed-reference", "ed-delete", "scale-clear", "config-load"]) {
-    $(id).disabled = state === "measuring";
+    $(id).disabled = busy;
   }
   for (const b of document.querySelectorAll("[data-tool]")) {
-    b.disabled = state === "measuring" && b.dataset.tool !== "select";
+    b.disabled = busy && b.dataset.tool !== "select";
   }
-  if (state === "measuring" && app.tool !== "select") setTool("select");
+  if (busy && app.tool !== "select") setTool("select");
   if (m.error) say(`measurement failed: ${m.error}`);
-  if (app.lastState === "measuring" && state !== "measuring") {
+  if (["measuring", "closing"].includes(app.lastState) && !busy) {
     app.positions = {};  // the gauges go back to where they are placed, ready for the next
     redraw();
     loadResults();
