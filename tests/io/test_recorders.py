@@ -560,3 +560,23 @@ def test_put_many_takes_rows_formatted_elsewhere(tmp_path: Path) -> None:
     results = read_results(recorder.folder)
     np.testing.assert_array_equal(results["p1_u"], values[:, 0])
     assert len(results) == 2
+
+
+def test_a_folder_whose_writer_died_is_closed_as_failed(tmp_path: Path) -> None:
+    # The writer is killed (kill -9): meta.json says "running" until whoever watched it
+    # records the end; the rows stay, counted, a line cut short left out.
+    from rtcorr.io.recorders import close_abandoned
+
+    recorder = ResultsRecorder(tmp_path / "out", ["frame", "time_s"], {"source": "test"})
+    for k in range(3):
+        recorder.put({"frame": k, "time_s": k / 10})
+    with open(recorder.folder / "results.csv", "a") as file:
+        file.write("3,0.")  # cut short by the kill
+    assert read_results(recorder.folder).meta["status"] == "running"
+    assert close_abandoned(recorder.folder, error="exit code -9")
+    meta = read_results(recorder.folder).meta
+    assert (meta["status"], meta["error"], meta["frames"]) == ("failed", "exit code -9", 3)
+    assert "finished" in meta
+    assert not close_abandoned(recorder.folder, error="again")  # an end is told once
+    recorder._syncer.stop()
+    recorder._file.close()  # what the kill would have done
