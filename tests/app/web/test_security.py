@@ -391,6 +391,25 @@ def test_tls_serves_https_and_wss_with_a_secure_cookie(
             assert ws.recv(timeout=10)
 
 
+def test_the_command_serves_https(
+    web_extra: None, tmp_path: Path, certificate: tuple[Path, Path]
+) -> None:
+    import httpx
+
+    cert, key = certificate
+    process, lines = _rtcorr_gui(tmp_path, "--certfile", str(cert), "--keyfile", str(key))
+    try:
+        found = re.search(r"open ((https://\S+/)\?token=\S+)", "".join(lines))
+        assert found, lines
+        with httpx.Client(verify=ssl.create_default_context(cafile=str(cert))) as client:
+            first = client.get(found.group(1), follow_redirects=False)
+            assert first.status_code == 303
+            assert "Secure" in first.headers["set-cookie"]
+            assert client.get(found.group(2) + "api/state").status_code == 200
+    finally:
+        _end(process)
+
+
 def test_a_bad_certificate_is_refused_with_the_reason(
     web_extra: None, controller: Controller, certificate: tuple[Path, Path], tmp_path: Path
 ) -> None:
