@@ -189,6 +189,13 @@ LOST = (
     | PointStatus.DEGENERATE
     | (PointStatus.NOT_SETTLED)
 )
+# As plain integers for the per-frame masks (an IntFlag operation costs microseconds).
+_EDGE = int(PointStatus.EDGE)
+_U_UNCONSTRAINED = int(PointStatus.U_UNCONSTRAINED)
+_V_UNCONSTRAINED = int(PointStatus.V_UNCONSTRAINED)
+_MISSING_U = int(LOST | PointStatus.U_UNCONSTRAINED)
+_MISSING_V = int(LOST | PointStatus.V_UNCONSTRAINED)
+_LOST = int(LOST)
 
 
 @dataclass(frozen=True)
@@ -602,6 +609,10 @@ class Tracker:
         self._share[which] = diagonal
         self._unconstrained[which] = ~(diagonal <= _WINDOW_SHARE_LIMIT)
         self._free = np.where(self._unconstrained, 0.0, 1.0)
+        self._steady = (
+            np.where(self._unconstrained[:, 0], _U_UNCONSTRAINED, 0)
+            | np.where(self._unconstrained[:, 1], _V_UNCONSTRAINED, 0)
+        ).astype(np.uint8)
         self._pinned = bool(self._unconstrained.any())
         # The extrapolation of an unconstrained direction is bounded (at ten-fold): its
         # component is NaN anyway, and the other must not be thrown by it.
@@ -772,7 +783,7 @@ class Tracker:
         state, quality, status = self._finish(state, quality, bad, cut, start, frames=count)
         quality = quality.reshape(count, points)
         status = status.reshape(count, points)
-        lost = (status & LOST) != 0
+        lost = (status & _LOST) != 0
         relative = state.estimate.reshape(count, points, 2)
         # A point the search from its fixed position loses (moved beyond its reach, or
         # a knock) may still be found from the frame before, as update() does: from
@@ -848,7 +859,7 @@ class Tracker:
         frame: NDArray[np.int64],
     ) -> None:
         """Warn of the points lost in a block; carry its last frames into the next."""
-        lost = (status & LOST) != 0
+        lost = (status & _LOST) != 0
         before = np.vstack([self._lost[None], lost[:-1]])
         for row in np.flatnonzero((lost & ~before).any(axis=1)):
             which = np.flatnonzero(lost[row] & ~before[row])
@@ -1151,7 +1162,7 @@ class Tracker:
         return _Measured(
             relative=state.estimate,
             quality=quality,
-            lost=(status & LOST) != 0,
+            lost=(status & _LOST) != 0,
             centre=self._centre + state.offset,
             window=state.fraction,
             # Kept for a new reference in the large mode only: the transform's output is
@@ -1183,21 +1194,24 @@ class Tracker:
         the passes, the qualities and the :class:`PointStatus` of each row (all rows are
         `searched` by default).
         """
-        points = self._rows(None, frames)
         rho = self._contraction
         # The passes aim at a tenth of 1/κ: an integer result (κ = 1) settles at 0.1 px.
         unsettled_above = max(_UNSETTLED, 0.1 / self.upsample)
-        if not (state.inside.all() and (quality >= self.min_quality).all()):
-            # The rows below overwrite the FFT's output, which the spectra may still be.
-            state = dataclasses.replace(state, spectra=state.spectra.copy())
-        change = np.zeros(len(points)) if state.change is None else state.change
-        unsettled = ~(np.nan_to_num(change, nan=np.inf) * rho <= unsettled_above)
+        change = np.zeros(len(quality)) if state.change is None else state.change
+        unsettled = ~(change * rho <= unsettled_above)  # NaN: unsettled
         inside = state.inside
         doubtful = ~(quality >= self.min_quality)
         doubtful |= (
             ~(quality >= _CONFIDENT) if searched is None else searched & ~(quality >= _CONFIDENT)
         )
         retry = np.flatnonzero(~bad & inside & (unsettled | doubtful))
+        if not retry.size and not bad.any() and inside.all():
+            # Every point right where the passes settled it: the live path's usual frame.
+            steady = self._steady if frames == 1 else np.tile(self._steady, frames)
+            return state, quality, steady.copy()
+        points = self._rows(None, frames)
+        # The rows below overwrite the FFT's output, which the spectra may still be.
+        state = dataclasses.replace(state, spectra=state.spectra.copy())
         ambiguous = np.zeros(len(points), dtype=bool)
         if retry.size and self._reach:
             which = points[retry]
@@ -1227,7 +1241,7 @@ class Tracker:
             assert sub.change is not None  # a forced pass was made
             # The wider search's result stands where it settled as well or better.
             better = (
-                (~(np.nan_to_num(sub.change, nan=np.inf) * rho > unsettled_above))
+                (sub.change * rho <= unsettled_above)
                 & (again >= np.where(unsettled[retry], -np.inf, quality[retry]))
                 & sub.inside
             )
@@ -1236,7 +1250,7 @@ class Tracker:
             quality = quality.copy()
             quality[keep] = again[better]
             change = state.change if state.change is not None else change
-            unsettled = ~(np.nan_to_num(change, nan=np.inf) * rho <= unsettled_above)
+            unsettled = ~(change * rho <= unsettled_above)
             inside = state.inside
         status = np.zeros(len(points), dtype=np.uint8)
         edge = np.flatnonzero(~inside & ~bad)
@@ -1371,7 +1385,7 @@ class Tracker:
         if self.mode == "large":
             self._last = np.where(lost[:, None], self._last, displacement)
             # A subset at the edge keeps its whole reference.
-            edge = (measured.status & PointStatus.EDGE) != 0
+            edge = (measured.status & _EDGE) != 0
             weak = np.flatnonzero(~lost & ~edge & (quality < self.rereference_below))
             if weak.size:
                 self._rereference(weak, displacement, measured)
@@ -1405,11 +1419,11 @@ class Tracker:
         ones (corrected by the reference point, in the output unit) and ``dx, dy,
         extension, strain``, each (M, E).
         """
-        along_x = status & (LOST | PointStatus.U_UNCONSTRAINED)
-        along_y = status & (LOST | PointStatus.V_UNCONSTRAINED)
-        missing = np.stack([along_x, along_y], axis=-1) != 0
         # Reported on the 1/κ grid that the user asked for (thesis eq. 3.13).
-        raw = np.where(missing, np.nan, np.round(displacement * self.upsample) / self.upsample)
+        raw = np.round(displacement * self.upsample) / self.upsample
+        if status.any():
+            missing = np.stack([status & _MISSING_U, status & _MISSING_V], axis=-1) != 0
+            raw[missing] = np.nan
         corrected = raw
         if self._reference_index is not None:
             corrected = raw - raw[:, self._reference_index, None]
