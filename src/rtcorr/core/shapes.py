@@ -144,6 +144,8 @@ _CONDITION_LIMIT = 1e8
 #: `_LEAST_DETERMINANT`, has diverged (folded or flipped the subset).
 _MOST_GRADIENT = 1.5
 _LEAST_DETERMINANT = 0.05
+#: Step (px at the subset's corners) of the rotation scan of a second try.
+_SCAN_STEP = 2.0
 
 
 class AffineStatus(enum.IntFlag):
@@ -712,18 +714,22 @@ class _Refiner:
     def search_rotation(self, which: NDArray[np.intp], start: Float, degrees: float) -> Float:
         """Starts rotated by the angle, within ±`degrees`, whose warp correlates best.
 
-        The scan's step moves the subset's corners by under a pixel, inside the
-        Gauss–Newton basin; the candidates are evaluated in blocks of subsets.
+        The scan's step moves the subset's corners by `_SCAN_STEP` px, well inside the
+        Gauss–Newton basin (which reaches 10° at N = 64 on speckle); the ZNCC of each
+        candidate is taken over every other pixel along each axis, a quarter of the
+        cost, which picks the same best angle.
         """
         prepared = self.prepared
         radius = max(float(np.max(np.abs(self.corners))) * math.sqrt(2.0), 1.0)
-        step = min(math.radians(2.0), 0.8 / radius)
+        step = min(math.radians(5.0), _SCAN_STEP / radius)
         reach = math.radians(degrees)
         count = max(1, int(math.ceil(reach / step)))
         angles = np.linspace(-reach, reach, 2 * count + 1)
         rows, cols = self.image.shape
         best = start.copy()
         best_score = np.full(which.size, -np.inf)
+        n = self.n
+        sparse = ((np.arange(n)[:, None] % 2 == 0) & (np.arange(n)[None, :] % 2 == 0)).ravel()
         base = _matrices(start)
         # One tile per subset that holds it at every angle (a disc of the corner radius).
         centre = prepared.centres[which] + start[:, :2]
@@ -742,11 +748,13 @@ class _Refiner:
                 continue
             subsets = which[inside]
             x, y = self.warp(subsets, m[inside])
-            g = self.current.sample(subsets, x, y)
+            g = self.current.sample(subsets, x[:, sparse], y[:, sparse])
+            f = prepared.reference[subsets][:, sparse]
             with np.errstate(invalid="ignore", divide="ignore"):
                 g -= g.mean(axis=1)[:, None]
-                score = np.einsum("kp,kp->k", g, prepared.reference[subsets]) / (
-                    np.sqrt(np.einsum("kp,kp->k", g, g)) * prepared.norm[subsets]
+                f = f - f.mean(axis=1)[:, None]
+                score = np.einsum("kp,kp->k", g, f) / np.sqrt(
+                    np.einsum("kp,kp->k", g, g) * np.einsum("kp,kp->k", f, f)
                 )
             better = np.zeros(which.size, dtype=bool)
             better[inside] = score > best_score[inside]
