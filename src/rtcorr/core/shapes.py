@@ -185,7 +185,7 @@ _RETRY = _NOT_CONVERGED | _DIVERGED | _LOW_QUALITY
 
 @dataclass(frozen=True)
 class PreparedAffine:
-    """Reference subsets made ready for affine refinement, reused for every frame.
+    r"""Reference subsets made ready for affine refinement, reused for every frame.
 
     Made by :func:`prepare_affine`; pass it to :func:`refine_affine`.
 
@@ -202,14 +202,14 @@ class PreparedAffine:
     offsets : ndarray, shape (K, 2)
         Offset ``(ξ, η)`` of each subset's first pixel from its point, px.
     reference : ndarray, shape (K, N * N)
-        Zero-mean reference subsets :math:`f - \\bar f`, rows in order.
+        Zero-mean reference subsets :math:`f - \bar f`, rows in order.
     norm : ndarray, shape (K,)
-        :math:`\\Delta f = \\sqrt{\\sum (f - \\bar f)^2}`.
+        :math:`\Delta f = \sqrt{\sum (f - \bar f)^2}`.
     descent : ndarray, shape (K, 6, N * N)
-        :math:`H^{-1} J^\\mathsf T`: the steepest-descent images times the inverse
+        :math:`H^{-1} J^\mathsf T`: the steepest-descent images times the inverse
         Hessian, so that an update is one matrix-vector product.
     hessian : ndarray, shape (K, 6, 6)
-        :math:`H = \\sum J^\\mathsf T J` in grey levels² (px² for the gradient terms).
+        :math:`H = \sum J^\mathsf T J` in grey levels² (px² for the gradient terms).
     degenerate : ndarray of bool, shape (K,)
         Reference subsets that cannot be refined (featureless, clipped, not finite or
         not fixing all six parameters).
@@ -231,7 +231,7 @@ class PreparedAffine:
 
 @dataclass(frozen=True)
 class AffineBatch:
-    """The results of refining K subsets.
+    r"""The results of refining K subsets.
 
     Attributes
     ----------
@@ -241,7 +241,7 @@ class AffineBatch:
     dudx, dudy, dvdx, dvdy : ndarray, shape (K,)
         Displacement gradients (dimensionless), NaN where ``status`` is not ``OK``.
     quality : ndarray, shape (K,)
-        ZNCC :math:`= 1 - C_\\mathrm{ZNSSD}/2` at the last warp evaluated, in [-1, 1];
+        ZNCC :math:`= 1 - C_\mathrm{ZNSSD}/2` at the last warp evaluated, in [-1, 1];
         kept for subsets that did not converge or matched poorly (it says how poorly),
         NaN where no warp could be evaluated.
     iterations : ndarray of int, shape (K,)
@@ -284,7 +284,7 @@ class AffineBatch:
 
 
 def _mirror(index: NDArray[np.intp], n: int) -> NDArray[np.intp]:
-    """Indices reflected into [0, n) about the edge pixels (scipy's ``mode='mirror'``)."""
+    """Reflect indices into [0, n) about the edge pixels (scipy's ``mode='mirror'``)."""
     if n == 1:
         return np.zeros_like(index)
     period = 2 * n - 2
@@ -349,7 +349,9 @@ def _check_subset(subset: Any) -> int:
     return n
 
 
-def prepare_affine(reference_image: Any, centres: Any, subset: int, *, order: Order = 5) -> PreparedAffine:
+def prepare_affine(
+    reference_image: Any, centres: Any, subset: int, *, order: Order = 5
+) -> PreparedAffine:
     """Cut and prepare the reference subsets for affine refinement, once per reference.
 
     Parameters
@@ -501,7 +503,7 @@ class _Current:
             return
         # New tiles for all of them, of one size that holds every box with room to move.
         extent = float(np.max(high - low)) if which.size else 0.0
-        size = int(math.ceil(extent + 2.0 * slack)) + 2 * self.margin + 1
+        size = math.ceil(extent + 2.0 * slack) + 2 * self.margin + 1
         if which.size * size * size >= self.image.size:
             self._use_whole()
             return
@@ -609,7 +611,10 @@ class _Refiner:
         n = prepared.subset
         self.n = n
         self.grid = np.stack(
-            [np.tile(np.arange(n, dtype=np.float64), n), np.repeat(np.arange(n, dtype=np.float64), n)]
+            [
+                np.tile(np.arange(n, dtype=np.float64), n),
+                np.repeat(np.arange(n, dtype=np.float64), n),
+            ]
         )  # (2, P): column, row of each pixel in the subset
         # The corners of each subset in (ξ, η), for its box: (K, 2, 4).
         first = prepared.offsets
@@ -660,13 +665,22 @@ class _Refiner:
                 break
             subsets = which[live]
             low, high = self.boxes(subsets, m)
-            outside = (low[:, 0] < 0) | (low[:, 1] < 0) | (high[:, 0] > cols - 1) | (
-                high[:, 1] > rows - 1
+            outside = (
+                (low[:, 0] < 0)
+                | (low[:, 1] < 0)
+                | (high[:, 0] > cols - 1)
+                | (high[:, 1] > rows - 1)
             )
             if outside.any():
                 status[live[outside]] = _OUTSIDE
                 keep = ~outside
-                live, subsets, m, low, high = live[keep], subsets[keep], m[keep], low[keep], high[keep]
+                live, subsets, m, low, high = (
+                    live[keep],
+                    subsets[keep],
+                    m[keep],
+                    low[keep],
+                    high[keep],
+                )
                 if live.size == 0:
                     break
             self.current.ensure(subsets, low, high, self.slack)
@@ -712,7 +726,7 @@ class _Refiner:
         return params, quality, iterations, status
 
     def search_rotation(self, which: NDArray[np.intp], start: Float, degrees: float) -> Float:
-        """Starts rotated by the angle, within ±`degrees`, whose warp correlates best.
+        """Return the starts rotated by the angle, within ±`degrees`, whose warp correlates best.
 
         The scan's step moves the subset's corners by `_SCAN_STEP` px, well inside the
         Gauss–Newton basin (which reaches 10° at N = 64 on speckle); the ZNCC of each
@@ -723,7 +737,7 @@ class _Refiner:
         radius = max(float(np.max(np.abs(self.corners))) * math.sqrt(2.0), 1.0)
         step = min(math.radians(5.0), _SCAN_STEP / radius)
         reach = math.radians(degrees)
-        count = max(1, int(math.ceil(reach / step)))
+        count = max(1, math.ceil(reach / step))
         angles = np.linspace(-reach, reach, 2 * count + 1)
         rows, cols = self.image.shape
         best = start.copy()
@@ -741,8 +755,11 @@ class _Refiner:
             m = np.matmul(rotation, base)
             m[:, :2, 2] = base[:, :2, 2]
             low, high = self.boxes(which, m)
-            inside = (low[:, 0] >= 0) & (low[:, 1] >= 0) & (high[:, 0] <= cols - 1) & (
-                high[:, 1] <= rows - 1
+            inside = (
+                (low[:, 0] >= 0)
+                & (low[:, 1] >= 0)
+                & (high[:, 0] <= cols - 1)
+                & (high[:, 1] <= rows - 1)
             )
             if not inside.any():
                 continue
@@ -846,13 +863,17 @@ def refine_affine(
     starts = _check_start(start, count)
     tolerance = _check_positive_float(tolerance, "tolerance")
     max_iterations = positive_int(max_iterations, "max_iterations")
-    if isinstance(min_quality, bool) or not isinstance(
-        min_quality, (int, float, np.integer, np.floating)
-    ) or not -1.0 <= float(min_quality) <= 1.0:
+    if (
+        isinstance(min_quality, bool)
+        or not isinstance(min_quality, (int, float, np.integer, np.floating))
+        or not -1.0 <= float(min_quality) <= 1.0
+    ):
         raise InvalidInputError(f"min_quality must be a number in [-1, 1], got {min_quality!r}")
-    if isinstance(rotation_search, bool) or not isinstance(
-        rotation_search, (int, float, np.integer, np.floating)
-    ) or not 0.0 <= float(rotation_search) <= 90.0:
+    if (
+        isinstance(rotation_search, bool)
+        or not isinstance(rotation_search, (int, float, np.integer, np.floating))
+        or not 0.0 <= float(rotation_search) <= 90.0
+    ):
         raise InvalidInputError(
             f"rotation_search must be a number of degrees in [0, 90], got {rotation_search!r}"
         )
