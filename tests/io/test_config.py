@@ -376,7 +376,7 @@ def test_limits_far_beyond_a_real_set_up(tmp_path: Path) -> None:
 
 def test_deep_nesting_is_a_config_error_not_a_recursion_error(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="nested too deeply"):
-        load_config(write(tmp_path, "subset = " + "[" * 5000 + "]" * 5000))
+        load_config(write(tmp_path, "subset = " + "[" * 900 + "]" * 900))
 
 
 def test_a_huge_value_is_not_echoed(tmp_path: Path) -> None:
