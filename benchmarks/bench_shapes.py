@@ -218,6 +218,32 @@ def _both(
     return translation, affine, result
 
 
+def _helped(
+    reference: np.ndarray, current: np.ndarray, u: np.ndarray, v: np.ndarray, n: int
+) -> np.ndarray:
+    """Errors (K,) of translation subsets cut at the true whole-pixel position.
+
+    The translation path given the start the affine one gets: ``register_many`` on the
+    reference subsets and the current ones cut at ``rint(point + truth)``.
+    """
+    offset = np.rint(np.stack([u, v], axis=1))
+    inside = np.all(
+        (np.rint(POINTS + offset) - n // 2 >= 0)
+        & (np.rint(POINTS + offset) - n // 2 + n <= np.array(SHAPE[::-1])),
+        axis=1,
+    )
+    errors = np.full(len(POINTS), np.nan)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        found = register_many(
+            _cut(reference, POINTS[inside], n), _cut(current, POINTS[inside] + offset[inside], n)
+        )
+    errors[inside] = np.hypot(
+        found.u + offset[inside, 0] - u[inside], found.v + offset[inside, 1] - v[inside]
+    )
+    return errors
+
+
 def _found(errors: np.ndarray) -> int:
     return int(np.count_nonzero(errors <= FOUND))
 
@@ -260,11 +286,13 @@ def accuracy(quick: bool) -> None:
 
     print(
         f"Rigid rotation about the frame centre, 20 points: found (error <= {FOUND} px), lost "
-        "(NaN) and the largest error of those not lost (px), translation | affine"
+        "(NaN) and the largest error of those not lost (px): Tracker (translation, from its "
+        "own search) | register_many cut at the true position | affine"
     )
     print(
         f"{'N':>4} {'degrees':>7} {'found':>7} {'lost':>6} {'max err':>8} {'found':>7} "
-        f"{'lost':>6} {'max err':>8} {'max grad err':>12} {'iter':>5}"
+        f"{'max err':>8} {'found':>7} {'lost':>6} {'max err':>8} {'max grad err':>12} "
+        f"{'iter':>5}"
     )
     for n in sizes:
         for degrees in (0, 2, 5, 10, 20, 30):
@@ -278,6 +306,7 @@ def accuracy(quick: bool) -> None:
             u = CX + c * (POINTS[:, 0] - CX) - s * (POINTS[:, 1] - CY) - POINTS[:, 0]
             v = CY + s * (POINTS[:, 0] - CX) + c * (POINTS[:, 1] - CY) - POINTS[:, 1]
             t, a, result = _both(reference, current, u, v, n)
+            helped = _helped(reference, current, u, v, n)
             grad = np.nanmax(
                 np.abs(
                     np.stack(
@@ -292,6 +321,7 @@ def accuracy(quick: bool) -> None:
             )
             print(
                 f"{n:4d} {degrees:7d} {_found(t):7d} {_lost(t):6d} {_largest(t):8.4f} "
+                f"{_found(helped):7d} {_largest(helped):8.4f} "
                 f"{_found(a):7d} {_lost(a):6d} {_largest(a):8.5f} {grad:12.1e} "
                 f"{result.iterations.mean():5.1f}"
             )
