@@ -547,6 +547,7 @@ class Tracker:
             )
         # Kept for the shrunk windows of subsets at the frame's edge and the wider search.
         self._reference_stack = reference_stack
+        self._bounds = self._offset_bounds(self._centre)
         self._gain = np.empty((len(self.points), 2, 2))
         self._unconstrained = np.zeros((len(self.points), 2), dtype=bool)
         self._share = np.zeros((len(self.points), 2))
@@ -621,13 +622,20 @@ class Tracker:
         bounded[:, [0, 1], [1, 0]] = np.clip(np.nan_to_num(bounded[:, [0, 1], [1, 0]]), -0.3, 0.3)
         self._gain[which] = np.linalg.inv(np.eye(2) - bounded)
 
+    def _offset_bounds(
+        self, reference: NDArray[np.intp]
+    ) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+        """Least and most whole-pixel offsets from `reference` at which a subset fits."""
+        half = self.subset // 2
+        low: NDArray[np.intp] = half - reference
+        high: NDArray[np.intp] = np.array(self.shape[::-1]) - self.subset + half - reference
+        return low, high
+
     def _place_clamped(
         self, offset: NDArray[np.intp], reference: NDArray[np.intp]
     ) -> NDArray[np.intp]:
         """Whole-pixel offsets moved just enough that the subsets fit in the frame."""
-        half = self.subset // 2
-        low = half - reference
-        high = np.array(self.shape[::-1]) - self.subset + half - reference
+        low, high = self._offset_bounds(reference)
         clamped: NDArray[np.intp] = np.minimum(np.maximum(offset, low), high)
         return clamped
 
@@ -914,7 +922,10 @@ class Tracker:
         it is measured on the part of it inside the frame (`_edge_settle`).
         """
         if reference is None:
-            reference = self._centre
+            low, high = self._bounds
+            clamped = np.minimum(np.maximum(offset, low), high)
+            inside_all: NDArray[np.bool_] = (clamped == offset).all(axis=1)
+            return self._centre + clamped, inside_all
         clamped = self._place_clamped(offset, reference)
         inside: NDArray[np.bool_] = (clamped == offset).all(axis=1)
         placed: NDArray[np.intp] = reference + clamped
@@ -1198,17 +1209,23 @@ class Tracker:
         # The passes aim at a tenth of 1/κ: an integer result (κ = 1) settles at 0.1 px.
         unsettled_above = max(_UNSETTLED, 0.1 / self.upsample)
         change = np.zeros(len(quality)) if state.change is None else state.change
-        unsettled = ~(change * rho <= unsettled_above)  # NaN: unsettled
         inside = state.inside
+        settled = change * rho <= unsettled_above  # NaN: not settled
+        sure = quality >= (_CONFIDENT if searched is None else self.min_quality)
+        if (
+            (settled & sure & inside).all()
+            and not bad.any()
+            and (searched is None or not searched.any() or (quality[searched] >= _CONFIDENT).all())
+        ):
+            # Every point right where the passes settled it: the live path's usual frame.
+            steady = self._steady if frames == 1 else np.tile(self._steady, frames)
+            return state, quality, steady.copy()
+        unsettled = ~settled
         doubtful = ~(quality >= self.min_quality)
         doubtful |= (
             ~(quality >= _CONFIDENT) if searched is None else searched & ~(quality >= _CONFIDENT)
         )
         retry = np.flatnonzero(~bad & inside & (unsettled | doubtful))
-        if not retry.size and not bad.any() and inside.all():
-            # Every point right where the passes settled it: the live path's usual frame.
-            steady = self._steady if frames == 1 else np.tile(self._steady, frames)
-            return state, quality, steady.copy()
         points = self._rows(None, frames)
         # The rows below overwrite the FFT's output, which the spectra may still be.
         state = dataclasses.replace(state, spectra=state.spectra.copy())
@@ -1402,6 +1419,7 @@ class Tracker:
         self._energy[which] = measured.energy[which]
         self._shift[which] += measured.window[which]
         self._centre[which] = measured.centre[which]
+        self._bounds = self._offset_bounds(self._centre)
         self._reference_stack[which] = measured.stack[which]
         self._measure_shares(which)
         self._base[which] = displacement[which]
