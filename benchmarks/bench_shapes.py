@@ -327,7 +327,8 @@ def accuracy(quick: bool) -> None:
             )
 
     print(
-        "Uniform strain exx = e, eyy = -0.3 e about the frame centre: RMS error (px) at the points"
+        "Uniform strain exx = e, eyy = -0.3 e about the frame centre: RMS error per axis (px) "
+        "at the points"
     )
     print(f"{'N':>4} {'strain':>7} {'translation':>12} {'affine':>9} {'max grad err':>12}")
     for n in sizes:
@@ -343,6 +344,7 @@ def accuracy(quick: bool) -> None:
                     )
                 )
             )
+            t, a = t / math.sqrt(2), a / math.sqrt(2)  # per axis
             print(f"{n:4d} {100 * strain:6.1f}% {_rms(t):12.5f} {_rms(a):9.5f} {grad:12.1e}")
 
     sigma = 2.0
