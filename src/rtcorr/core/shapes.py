@@ -52,9 +52,10 @@ smallest systematic error for a given support: its coefficients are found by a r
 prefilter (`scipy.ndimage.spline_filter1d`) and the samples by
 `scipy.ndimage.map_coordinates`, compiled code. Interpolation bias is the classical
 S-shaped error against the subpixel shift (Schreier, Braasch and Sutton [4]_), zero at
-whole and half pixels; on the simulated speckle (Gaussian speckles of σ = 2 px) it is
-some 2e-4 px at most for degree 5 and some ten times more for degree 3
-(``benchmarks/bench_shapes.py`` measures it), while degree 5 costs some 20 % more time.
+whole and half pixels. On the simulated speckle (Gaussian speckles of σ = 2 px) it is
+3e-5 px at most for degree 5 and 3.3e-4 px for degree 3; on speckles of σ = 1 px,
+1.5e-3 and 4.8e-3 px (``benchmarks/bench_shapes.py`` measures it). Degree 3 is some 1.7
+times faster.
 The reference's gradients are those of the same spline at its nodes, so the linearisation
 matches the interpolant.
 
@@ -365,7 +366,8 @@ def prepare_affine(
         N, the subset size in px (at least 5; odd or even).
     order : {3, 5}, optional
         Degree of the B-spline that interpolates the current image and differentiates
-        the reference (default 5: less bias for some 20 % more time).
+        the reference (default 5: a tenth of the bias of degree 3, which is some 1.7
+        times faster; see the module notes).
 
     Returns
     -------
@@ -687,15 +689,18 @@ class _Refiner:
             x, y = self.warp(subsets, m)
             g = self.current.sample(subsets, x, y)
             iterations[live] += 1
+            everyone = subsets.size == len(prepared)  # then `subsets` is 0 .. K - 1
+            reference = prepared.reference if everyone else prepared.reference[subsets]
+            descent = prepared.descent if everyone else prepared.descent[subsets]
             with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
                 g -= g.mean(axis=1)[:, None]
                 norm_g = np.sqrt(np.einsum("kp,kp->k", g, g))
                 norm_f = prepared.norm[subsets]
                 flat = ~(norm_g > _FEATURELESS * self.n * np.maximum(np.abs(g).max(axis=1), 1.0))
-                residual = prepared.reference[subsets] - (norm_f / norm_g)[:, None] * g
+                residual = reference - (norm_f / norm_g)[:, None] * g
                 znssd = np.einsum("kp,kp->k", residual, residual) / (norm_f * norm_f)
                 quality[live] = 1.0 - 0.5 * znssd
-                step = -np.matmul(prepared.descent[subsets], residual[:, :, None])[:, :, 0]
+                step = -np.matmul(descent, residual[:, :, None])[:, :, 0]
                 updated = np.matmul(m, np.linalg.inv(_matrices(step)))
                 change = np.abs(updated - m)
                 moved = np.maximum(change[:, 0, 2], change[:, 1, 2])
