@@ -85,7 +85,10 @@ def test_starts_from_the_translation_path(reference: np.ndarray) -> None:
     np.testing.assert_allclose(result.v, -0.62, atol=0.004)
 
 
-@pytest.mark.parametrize(("n", "degrees"), [(64, 0), (64, 5), (64, 12), (64, 30), (32, 20)])
+@pytest.mark.parametrize(
+    ("n", "degrees"),
+    [(64, d) for d in (0, 5, 10, 15, 20, 25, 30)] + [(32, d) for d in (10, 20, 30)],
+)
 def test_rigid_rotation_is_found_from_the_translation(
     reference: np.ndarray, n: int, degrees: float
 ) -> None:
@@ -100,6 +103,21 @@ def test_rigid_rotation_is_found_from_the_translation(
     np.testing.assert_allclose(result.dudy, -s, atol=2e-4)
     np.testing.assert_allclose(result.dvdx, s, atol=2e-4)
     np.testing.assert_allclose(result.dvdy, c - 1, atol=2e-4)
+
+
+def test_a_start_with_the_shape_converges_at_once(reference: np.ndarray) -> None:
+    # The next frame starts from the last one's six parameters: no second try needed.
+    theta = math.radians(30)
+    current, u, v = _rotated(theta)
+    c, s = math.cos(theta), math.sin(theta)
+    start = np.column_stack(
+        [u + 0.2, v - 0.1] + [np.full(len(POINTS), g) for g in (c - 1, -s, s, c - 1)]
+    )
+    prepared = prepare_affine(reference, POINTS, 64)
+    result = refine_affine(prepared, current, start, rotation_search=0)
+    assert result.ok.all()
+    assert result.iterations.max() <= 4
+    assert np.hypot(result.u - u, result.v - v).max() <= 0.01
 
 
 def test_large_rotation_needs_the_second_try(reference: np.ndarray) -> None:
