@@ -202,6 +202,21 @@ def test_failures_are_nan_with_their_reason(reference: np.ndarray) -> None:
     assert np.isnan(flat.u[1])
 
 
+def test_a_pixel_not_finite_spoils_only_the_subsets_near_it(reference: np.ndarray) -> None:
+    current = _specimen(motions=[Translation(u=0.4, v=0.2)]).frame(1)
+    prepared = prepare_affine(reference, POINTS, 32)
+    clean = refine_affine(prepared, current, np.zeros((len(POINTS), 2)))
+    holed = current.copy()
+    x, y = np.rint(POINTS[4]).astype(int)
+    holed[y + 5, x - 3] = np.nan  # inside the subset of the centre point
+    result = refine_affine(prepared, holed, np.zeros((len(POINTS), 2)))
+    assert result.status[4] == AffineStatus.DEGENERATE
+    assert np.isnan(result.u[4])
+    others = np.arange(len(POINTS)) != 4
+    assert result.ok[others].all()
+    np.testing.assert_allclose(result.params[others], clean.params[others], atol=1e-9)
+
+
 def test_noise_within_one_and_a_half_cramer_rao_bounds(reference: np.ndarray) -> None:
     # Noise in the current image only, against a noise-free reference: the bound is
     # σ / sqrt(Σ I_x²) per axis (rtcorr.core.pattern.subset_quality).

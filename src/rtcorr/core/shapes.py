@@ -606,6 +606,17 @@ class _Refiner:
         min_quality: float,
     ) -> None:
         self.prepared = prepared
+        # Pixels that are not finite would spread through the recursive prefilter: they
+        # are filled with the image's mean, and a subset whose warp comes within the
+        # prefilter's reach of one is DEGENERATE (a summed-area table counts them).
+        bad = ~np.isfinite(image)
+        self.holes: Float | None = None
+        if bad.any():
+            fill = float(np.mean(image[~bad])) if not bad.all() else 0.0
+            image = np.where(bad, fill, image)
+            table = np.zeros((image.shape[0] + 1, image.shape[1] + 1))
+            np.cumsum(np.cumsum(bad, axis=0), axis=1, out=table[1:, 1:])
+            self.holes = table
         self.image = image
         self.tolerance = tolerance
         self.max_iterations = max_iterations
@@ -630,6 +641,21 @@ class _Refiner:
         )
         self.slack = 3.0 + n / 16.0
         self.current = _Current(image, prepared.order, len(prepared))
+
+    def near_holes(self, low: Float, high: Float) -> NDArray[np.bool_]:
+        """Which boxes come within the prefilter's reach of a pixel that is not finite."""
+        if self.holes is None:
+            return np.zeros(low.shape[0], dtype=bool)
+        rows, cols = self.image.shape
+        reach = self.current.margin
+        c0 = np.clip(np.floor(low[:, 0]).astype(np.intp) - reach, 0, cols)
+        r0 = np.clip(np.floor(low[:, 1]).astype(np.intp) - reach, 0, rows)
+        c1 = np.clip(np.ceil(high[:, 0]).astype(np.intp) + reach + 1, 0, cols)
+        r1 = np.clip(np.ceil(high[:, 1]).astype(np.intp) + reach + 1, 0, rows)
+        t = self.holes
+        count = t[r1, c1] - t[r0, c1] - t[r1, c0] + t[r0, c0]
+        near: NDArray[np.bool_] = count > 0
+        return near
 
     def boxes(self, which: NDArray[np.intp], m: Float) -> tuple[Float, Float]:
         """Bounding boxes (x, y) of the warped subsets `which` in the current image."""
@@ -673,9 +699,11 @@ class _Refiner:
                 | (high[:, 0] > cols - 1)
                 | (high[:, 1] > rows - 1)
             )
-            if outside.any():
+            holed = ~outside & self.near_holes(low, high)
+            if outside.any() or holed.any():
                 status[live[outside]] = _OUTSIDE
-                keep = ~outside
+                status[live[holed]] = _DEGENERATE
+                keep = ~(outside | holed)
                 live, subsets, m, low, high = (
                     live[keep],
                     subsets[keep],
