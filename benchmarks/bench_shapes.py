@@ -9,6 +9,7 @@ specimen it times
   once by ``prepare_affine``, each frame started from the last one's parameters (a
   sequence in harmonic motion of some 0.1 px per frame, as a camera at a high rate sees
   it); the tiles of the current image, their prefilter and every iteration are inside;
+- ``degree 3``: the same with the cubic B-spline (``order=3``);
 - ``affine cold``: the same started from the rounded true translation with zero
   gradients (up to half a pixel off, as the integer peak of a correlation gives);
 - ``translation``: ``rtcorr.register_many`` on the same subsets, references prepared
@@ -97,7 +98,8 @@ def _cut(image: np.ndarray, points: np.ndarray, n: int) -> np.ndarray:
 def speed(quick: bool) -> None:
     print(f"Speed, {SHAPE[1]} x {SHAPE[0]} px 8-bit frames, one thread (subsets per second)")
     print(
-        f"{'N':>4} {'K':>4} {'affine/s':>9} {'iter':>5} {'cold/s':>8} {'iter':>5} "
+        f"{'N':>4} {'K':>4} {'affine/s':>9} {'iter':>5} {'degree 3':>9} {'cold/s':>8} "
+        f"{'iter':>5} "
         f"{'translation/s':>14} {'affine/transl.':>15}"
     )
     reference = Specimen(SHAPE, seed=1).reference()
@@ -105,6 +107,7 @@ def speed(quick: bool) -> None:
         SHAPE, seed=1, motions=[Harmonic(amplitude_u=1.5, amplitude_v=-2.0, frequency=1.0)]
     )
     frames = [moving.frame(i) for i in range(1, 13)]
+    frames += frames[-2:0:-1]  # back and forth, so that the live sequence never jumps
     rng = np.random.default_rng(3)
     jumps = rng.uniform(-2, 2, (4, 2))
     cold = [Specimen(SHAPE, seed=1, motions=[Translation(u=u, v=v)]).frame(1) for u, v in jumps]
@@ -115,6 +118,7 @@ def speed(quick: bool) -> None:
                 [rng.uniform(n, SHAPE[1] - n, count), rng.uniform(n, SHAPE[0] - n, count)]
             )
             prepared = prepare_affine(reference, points, n)
+            cubic = prepare_affine(reference, points, n, order=3)
             state = {"params": np.zeros((count, 6)), "iterations": 0.0, "calls": 0}
 
             def live(prepared=prepared, state=state) -> None:
@@ -138,10 +142,12 @@ def speed(quick: bool) -> None:
 
             affine_rate = count * len(frames) / _best(live, repeats)
             iterations = state["iterations"] / state["calls"]
+            cubic_rate = count * len(frames) / _best(lambda p=cubic: live(p), repeats)
             cold_rate = count * len(cold) / _best(cold_start, repeats)
             translation_rate = count * len(frames) / _best(translation, repeats)
             print(
-                f"{n:4d} {count:4d} {affine_rate:9.0f} {iterations:5.1f} {cold_rate:8.0f} "
+                f"{n:4d} {count:4d} {affine_rate:9.0f} {iterations:5.1f} {cubic_rate:9.0f} "
+                f"{cold_rate:8.0f} "
                 f"{state['cold']:5.1f} {translation_rate:14.0f} "
                 f"{affine_rate / translation_rate:15.2f}"
             )
