@@ -71,13 +71,13 @@ warp leaves the frame is reported `OUTSIDE`.
 have converged or failed drop out of later iterations.
 
 **When the start is far off.** Gauss–Newton converges from a start whose warp puts each
-pixel within about a speckle of its match. A translation start is enough for strains of
-several per cent, but not for a rotation of more than a few degrees at N = 64 (its
-corners are off by :math:`N\theta/\sqrt 2`). A subset that does not converge from its
-start, or converges to a poor match, is therefore tried again from the rotation, within
-``rotation_search`` degrees of the start, whose warp correlates best (a one-dimensional
-scan of the ZNCC, in steps small enough for the corners to move by less than a pixel),
-and keeps the better result.
+pixel within a few speckles of its match. A translation start is enough for strains of
+several per cent and for rotations to about 10° at N = 64 (15° at N = 32), but not
+beyond (the corners are off by :math:`N\theta/\sqrt 2`). A subset that does not converge
+from its start, or converges to a poor match, is therefore tried again from the rotation,
+within ``rotation_search`` degrees of the start, whose warp correlates best (a
+one-dimensional scan of the ZNCC in steps that move the corners by 2 px), and keeps the
+better result.
 
 Results follow DESIGN.md: ``x`` is the column, ``y`` the row, ``u`` right, ``v`` down,
 ``current(x + u, y + v) ≈ reference(x, y)``. A subset that is not measured has NaN
