@@ -32,7 +32,10 @@ true translation at the point, gradients zero):
 - uniform strain 0.5--5 % (``UniformStrain``, rendered exactly): RMS error at the
   points and, for affine subsets, the largest error of the gradients;
 - noise σ = 2 grey levels in the current frame against a noise-free reference: RMS error
-  over the Cramér–Rao bound ``σ / sqrt(Σ I_x²)`` of ``rtcorr.core.pattern.subset_quality``.
+  over the Cramér–Rao bound ``σ / sqrt(Σ I_x²)`` of ``rtcorr.core.pattern.subset_quality``;
+- the virtual-stretching study's images (``rtcorr stretch``: the 8-bit specimen with noise
+  2, stretched by 0.5--5 % along x): RMS error of the ends' ``u`` and of the gauges'
+  strain, the study's own translation figures beside the affine ones.
 
 The machine's load average is printed: on a shared machine the rates are lower bounds.
 """
@@ -57,8 +60,10 @@ from collections.abc import Callable
 import numpy as np
 
 from rtcorr import Point, Tracker, prepare_references, register_many
+from rtcorr.core.gauges import extensometer_readings
 from rtcorr.core.pattern import subset_quality
 from rtcorr.core.shapes import AffineBatch, prepare_affine, refine_affine
+from rtcorr.core.stretching import stretch_image, virtual_stretching
 from rtcorr.core.synthetic import (
     Harmonic,
     Specimen,
@@ -373,6 +378,49 @@ def accuracy(quick: bool) -> None:
         )
 
 
+def stretching() -> None:
+    """Measure the virtual-stretching study's images with both shapes."""
+    reference = Specimen(noise=2.0).reference()  # as benchmarks/bench_stretch.py
+    sizes = (32, 64)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        report = virtual_stretching(reference, subsets=sizes, steps=10)
+    ends_a = np.array([a for a, _ in report.gauges], dtype=np.float64)
+    ends_b = np.array([b for _, b in report.gauges], dtype=np.float64)
+    ends = np.concatenate([ends_a, ends_b])
+    print(
+        "Virtual stretching (rtcorr stretch's images: the 8-bit specimen, noise 2, stretched "
+        f"along x, {len(report.gauges)} gauges): RMS error of u at the ends (px) and RMS "
+        "strain error (% of the reading); translation is the study's own (Tracker, large "
+        "mode), affine starts from the rounded truth"
+    )
+    print(
+        f"{'N':>4} {'strain':>7} {'transl. u':>10} {'affine u':>9} {'transl. %':>10} "
+        f"{'affine %':>9} {'affine lost':>11}"
+    )
+    prepared = {n: prepare_affine(reference, ends, n) for n in sizes}
+    for j, strain in enumerate(report.strains):
+        if strain == 0:
+            continue
+        stretched = np.clip(np.rint(stretch_image(reference, float(strain))), 0, 255)
+        true_u = strain * (ends[:, 0] - report.centre)
+        start = np.column_stack([np.rint(true_u), np.zeros(len(ends))])
+        half = len(ends_a)
+        du_a = np.column_stack([true_u[:half], np.zeros(half)])
+        du_b = np.column_stack([true_u[half:], np.zeros(half)])
+        truth = extensometer_readings(ends_a, ends_b, du_a, du_b)[3]
+        for i, n in enumerate(sizes):
+            result = refine_affine(prepared[n], stretched.astype(np.uint8), start)
+            measured = np.column_stack([result.u, result.v])
+            readings = extensometer_readings(ends_a, ends_b, measured[:half], measured[half:])[3]
+            strain_rms = float(np.sqrt(np.mean((readings - truth) ** 2)))
+            print(
+                f"{n:4d} {100 * strain:6.1f}% {report.u_error_rms[i, j]:10.4f} "
+                f"{_rms(result.u - true_u):9.4f} {100 * report.strain_error_rel[i, j]:10.3f} "
+                f"{100 * strain_rms / strain:9.3f} {int((~result.ok).sum()):11d}"
+            )
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=(__doc__ or "").split("\n")[0])
     parser.add_argument(
@@ -386,6 +434,8 @@ def main() -> int:
     bias()
     print()
     accuracy(args.quick)
+    print()
+    stretching()
     return 0
 
 
