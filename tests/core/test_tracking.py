@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -492,3 +494,42 @@ def test_dic_challenge_top_row_is_measured_as_it_leaves_the_frame(dic_challenge)
     assert np.isfinite(sample.v[top]).all()
     assert (sample.status[top] == PointStatus.EDGE).all()
     np.testing.assert_allclose(sample.v[top], commanded, atol=0.02)
+
+
+def test_a_rotated_pattern_is_measured_right_or_lost_never_wrong() -> None:
+    # A rigid rotation about the frame's centre moves points by up to 57 px and turns
+    # their patterns: translation subsets cannot follow that, and must say so.
+    from rtcorr.core.synthetic import render_speckles
+
+    specimen = Specimen(SHAPE, seed=11, quantize=False)
+    speckles = specimen.speckles
+    cx, cy = (SHAPE[1] - 1) / 2, (SHAPE[0] - 1) / 2
+    points = [
+        Point(f"p{i}", cx + dx + 0.3, cy + dy - 0.2)
+        for i, (dx, dy) in enumerate(
+            (dx, dy) for dx in range(-150, 151, 75) for dy in (-90, 30, 90)
+        )
+    ]
+    position = np.array([[p.x, p.y] for p in points])
+    for degrees in (3.0, 20.0):
+        c, s = np.cos(np.radians(degrees)), np.sin(np.radians(degrees))
+        x = cx + c * (speckles.x - cx) - s * (speckles.y - cy)
+        y = cy + s * (speckles.x - cx) + c * (speckles.y - cy)
+        current = 0.5 * 255 + render_speckles(
+            SHAPE, x, y, speckles.sigma, speckles.sigma, speckles.amplitude
+        )
+        u = cx + c * (position[:, 0] - cx) - s * (position[:, 1] - cy) - position[:, 0]
+        v = cy + s * (position[:, 0] - cx) + c * (position[:, 1] - cy) - position[:, 1]
+        tracker = Tracker(specimen.reference(), points, subset=32, upsample=100)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DegenerateSubsetWarning)
+            sample = tracker.update(current)
+        error = _errors(sample, u, v)
+        valid = np.isfinite(error)
+        # A translation subset under a rotation reports the motion of its texture's
+        # centroid, a few px off the point: an error of the angle times that, some
+        # 0.1 px a degree at N = 32 (deforming subsets, issue 19, remove it). Never a
+        # wrong peak, tens of px off with a good quality, as 5 points were at 20°.
+        assert (error[valid] <= 0.15 * degrees).all(), (degrees, error[valid].max())
+        if degrees < 5:
+            assert valid.all()

@@ -145,6 +145,12 @@ _EDGE_PASSES = 8
 #: counts, and the most that second peak may be, as a fraction of the main one.
 _PEAK_WIDTH = 3
 _SECOND_PEAK = 0.9
+#: The least zero-normalised correlation of a wider search's peak: the best of the
+#: thousand-odd positions of unrelated speckle reaches some 0.3 at N = 32; a pattern
+#: found again, even strained or rotated by a few degrees, well above 0.5.
+_SEARCH_PEAK = 0.5
+#: A point settled from a wider search's peak must stay within this (px) of it.
+_SEARCH_DRIFT = 1.5
 #: A point searched for afresh (from its start, not from the last frame) that
 #: correlates below this is searched for again over a wider region before it is
 #: believed: a peak found from a subset that half left the pattern may be a wrong one.
@@ -1006,7 +1012,7 @@ class Tracker:
         whole-pixel position of a region reaching `_SEARCH_REACH` N around the start,
         so that the pattern is whole in the window at the true position however far it
         jumped. A point whose best peak is not clearly above every other peak (beyond
-        the speckle's own width) is ambiguous.
+        the speckle's own width), or is below `_SEARCH_PEAK`, is ambiguous.
         """
         n, reach = self.subset, self._reach
         size = n + 2 * reach
@@ -1049,7 +1055,7 @@ class Tracker:
             (np.abs(grid_x[None] - px[:, None]) <= _PEAK_WIDTH) | pinned[:, :1]
         )
         second = np.where(near, -1.0, score).max(axis=1)
-        ambiguous = ~(second < _SECOND_PEAK * peak)
+        ambiguous = ~(second < _SECOND_PEAK * peak) | ~(peak >= _SEARCH_PEAK)
         corner = centre - half
         estimate: Float = (corner + np.stack([px, py], axis=1) - (reference - n // 2)).astype(
             np.float64
@@ -1257,6 +1263,10 @@ class Tracker:
             again = self._correlation(sub.peak, sub.energy, points=which)
             assert sub.change is not None  # a forced pass was made
             # The wider search's result stands where it settled as well or better.
+            # A settle that wandered off the peak it started from climbed a slope of
+            # no match.
+            wandered = ~(np.abs(sub.estimate - found).max(axis=1) <= _SEARCH_DRIFT)
+            ambiguous[retry] |= wandered
             better = (
                 (sub.change * rho <= unsettled_above)
                 & (again >= np.where(unsettled[retry], -np.inf, quality[retry]))
