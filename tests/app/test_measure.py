@@ -269,7 +269,8 @@ def test_sigterm_stops_cleanly_and_keeps_the_data(tmp_path: Path) -> None:
 
 def test_kill_9_loses_at_most_the_last_second(tmp_path: Path) -> None:
     # A real crash: the process is killed without a chance to clean up. Frames come at
-    # 100 per second (--realtime), so row k is measured about k/100 s after row 0.
+    # up to 100 per second (--realtime); the rows measured more than a second before the
+    # kill, at the rate the run reached, must all be on disk.
     out = tmp_path / "results"
     process = subprocess.Popen(
         [
@@ -287,14 +288,21 @@ def test_kill_9_loses_at_most_the_last_second(tmp_path: Path) -> None:
         stderr=subprocess.DEVNULL,
     )
     first_row = _wait_for_rows(out / "results.csv", 1, process)
-    time.sleep(3.0)
+    # The rate at which rows reach the file, as the run goes (at most the 100 frames/s
+    # of the source; less where rendering the specimen takes longer, on a slow machine).
+    seen: list[tuple[float, int]] = []
+    while time.monotonic() < first_row + 3.0:
+        seen.append((time.monotonic(), (out / "results.csv").read_text().count("\n")))
+        time.sleep(0.1)
     killed = time.monotonic()
     os.kill(process.pid, signal.SIGKILL)
     process.wait(timeout=10)
     results = read_results(out)
+    clock, rows = np.array(seen, dtype=float).T
+    rate = float(np.polyfit(clock, rows, 1)[0])
     # Rows measured more than a second before the kill must all be there.
-    expected = int((killed - first_row - 1.0) * 100 * 0.9)
-    assert len(results) >= expected > 100
+    expected = int((killed - first_row - 1.0) * rate * 0.9)
+    assert len(results) >= expected > 30
     np.testing.assert_array_equal(results.frame, np.arange(len(results)))
 
 
