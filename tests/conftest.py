@@ -44,6 +44,26 @@ def _missing(message: str) -> None:
     pytest.skip(message)
 
 
+#: How the browser tests start Chromium here: headless, as root, and without the
+#: background connections this machine's closed network refuses.
+CHROMIUM_ARGS = (
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+)
+
+
+@pytest.fixture(scope="session")
+def chromium_args() -> list[str]:
+    """The command-line flags of Chromium for the browser tests (a fresh list each time)."""
+    return list(CHROMIUM_ARGS)
+
+
 @pytest.fixture(scope="session")
 def chromium() -> Path:
     """Debian's Chromium, driven by Playwright (never `playwright install`)."""

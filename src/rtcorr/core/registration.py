@@ -164,9 +164,7 @@ class _Basis:
 _TAPER = {"hann": 1.0, "tukey": 0.3}
 
 
-def _taper(
-    window: Window, n: int, shift: Any = 0.0, length: Any = None
-) -> NDArray[np.float64]:
+def _taper(window: Window, n: int, shift: Any = 0.0, length: Any = None) -> NDArray[np.float64]:
     """Window over n samples, centred (n − 1)/2 + shift px, zero outside its support.
 
     A shifted window is the same continuous function sampled at other points, so a

@@ -210,13 +210,18 @@ class _Measured:
 
     relative: Float  # (K, 2) displacement from the point's reference, unrounded
     quality: Float  # (K,)
-    lost: NDArray[np.bool_]  # (K,)
     centre: NDArray[np.intp]  # (K, 2) whole-pixel centres of the last subsets cut
     window: Float  # (K, 2) window shift of the last pass, beyond the reference's
     spectra: NDArray[Any]  # (K, N, N//2 + 1) spectra of the last pass
     energy: NDArray[np.floating[Any]]  # (K,)
     stack: NDArray[Any]  # (K, N, N) the subsets of the last pass
     status: NDArray[np.uint8]  # (K,) PointStatus
+
+    @property
+    def lost(self) -> NDArray[np.bool_]:
+        """Which points are lost in this frame (`LOST` flags)."""
+        lost: NDArray[np.bool_] = (self.status & _LOST) != 0
+        return lost
 
 
 @dataclass(frozen=True)
@@ -793,8 +798,7 @@ class Tracker:
         )
         state = self._settle(state, cut, bad, np.full(rows, np.inf), forced=True, frames=count)
         quality = self._correlation(state.peak, state.energy, count)
-        start = np.zeros((points, 2), dtype=np.intp)
-        state, quality, status = self._finish(state, quality, bad, cut, start, frames=count)
+        state, quality, status = self._finish(state, quality, bad, cut, frames=count)
         quality = quality.reshape(count, points)
         status = status.reshape(count, points)
         lost = (status & _LOST) != 0
@@ -1064,7 +1068,7 @@ class Tracker:
 
     def _edge_settle(
         self, cut: Cut, rows: NDArray[np.intp], points: NDArray[np.intp], estimate: Float
-    ) -> tuple[Float, Float, NDArray[np.bool_]]:
+    ) -> tuple[Float, Float, NDArray[np.bool_], NDArray[np.bool_]]:
         """Measure subsets that leave the frame on the part of them still inside.
 
         Both windows are shrunk, by as much on each side, to what of the subset is still
@@ -1080,6 +1084,7 @@ class Tracker:
         floor = max(0.1 / self.upsample, _FLOOR)
         quality = np.zeros(len(rows))
         outside = np.zeros(len(rows), dtype=bool)
+        change = np.full(len(rows), np.inf)
         for _ in range(_EDGE_PASSES):
             offset = np.rint(estimate).astype(np.intp)
             centre, _ = self._place(offset, reference)
@@ -1112,7 +1117,9 @@ class Tracker:
                 quality = np.nan_to_num(peak / np.sqrt(own_energy * energy))
             if not np.where(outside, 0.0, change).max(initial=0.0) >= floor:
                 break
-        return estimate, np.clip(quality, -1.0, 1.0), outside
+        # Still moving after the last pass: no fixed point reached.
+        unsettled = ~(change <= max(_UNSETTLED, floor)) & ~outside
+        return estimate, np.clip(quality, -1.0, 1.0), outside, unsettled
 
     def _measure(self, image: NDArray[Any]) -> _Measured:
         """Measure all points in one frame, each relative to its own reference.
@@ -1158,8 +1165,8 @@ class Tracker:
             energy = self._energy
             peak = np.zeros(count)
             cold = np.arange(count)
-        start = self._start()
         if cold.size:
+            start = self._start()
             estimate[cold], stack[cold], offset[cold], bad[cold] = self._search(image, cold, start)
             inside[cold] = True
             change[cold] = np.inf
@@ -1173,13 +1180,10 @@ class Tracker:
             quality = self._correlation(state.peak, state.energy)
         searched = np.zeros(count, dtype=bool)
         searched[cold] = True
-        state, quality, status = self._finish(
-            state, quality, bad, cut, start, frames=1, searched=searched
-        )
+        state, quality, status = self._finish(state, quality, bad, cut, frames=1, searched=searched)
         return _Measured(
             relative=state.estimate,
             quality=quality,
-            lost=(status & _LOST) != 0,
             centre=self._centre + state.offset,
             window=state.fraction,
             # Kept for a new reference in the large mode only: the transform's output is
@@ -1196,7 +1200,6 @@ class Tracker:
         quality: Float,
         bad: NDArray[np.bool_],
         cut: Cut,
-        start: NDArray[np.intp],
         *,
         frames: int,
         searched: NDArray[np.bool_] | None = None,
@@ -1216,21 +1219,15 @@ class Tracker:
         unsettled_above = max(_UNSETTLED, 0.1 / self.upsample)
         change = np.zeros(len(quality)) if state.change is None else state.change
         inside = state.inside
-        settled = change * rho <= unsettled_above  # NaN: not settled
-        sure = quality >= (_CONFIDENT if searched is None else self.min_quality)
-        if (
-            (settled & sure & inside).all()
-            and not bad.any()
-            and (searched is None or not searched.any() or (quality[searched] >= _CONFIDENT).all())
-        ):
+        unsettled = ~(change * rho <= unsettled_above)  # NaN: not settled
+        unsure = ~(quality >= _CONFIDENT)
+        doubtful = ~(quality >= self.min_quality) | (
+            unsure if searched is None else searched & unsure
+        )
+        if not (unsettled | doubtful).any() and not bad.any() and inside.all():
             # Every point right where the passes settled it: the live path's usual frame.
             steady = self._steady if frames == 1 else np.tile(self._steady, frames)
             return state, quality, steady.copy()
-        unsettled = ~settled
-        doubtful = ~(quality >= self.min_quality)
-        doubtful |= (
-            ~(quality >= _CONFIDENT) if searched is None else searched & ~(quality >= _CONFIDENT)
-        )
         retry = np.flatnonzero(~bad & inside & (unsettled | doubtful))
         points = self._rows(None, frames)
         # The rows below overwrite the FFT's output, which the spectra may still be.
@@ -1238,11 +1235,13 @@ class Tracker:
         ambiguous = np.zeros(len(points), dtype=bool)
         if retry.size and self._reach:
             which = points[retry]
-            found, ambiguous[retry] = self._wide_search(cut, retry, which, start[which])
-            offset = np.rint(found).astype(np.intp)
+            # From where the point's search started (its subset's fixed position in the
+            # small mode, the frame before's in the large).
+            start = self._start()[which]
+            found, ambiguous[retry] = self._wide_search(cut, retry, which, start)
             sub = _Passes(
                 found,
-                np.full_like(offset, np.iinfo(np.intp).min // 4),  # forces the first cut
+                np.full((retry.size, 2), np.iinfo(np.intp).min // 4),  # forces the first cut
                 np.empty((retry.size, *self._basis.shape), dtype=self.dtype),
                 np.ones(retry.size, dtype=bool),
                 np.zeros((retry.size, 2)),
@@ -1282,18 +1281,18 @@ class Tracker:
         status = np.zeros(len(points), dtype=np.uint8)
         edge = np.flatnonzero(~inside & ~bad)
         if edge.size:
-            estimate, edge_quality, outside = self._edge_settle(
+            estimate, edge_quality, outside, edge_unsettled = self._edge_settle(
                 cut, edge, points[edge], state.estimate[edge]
             )
             state.estimate[edge] = estimate
             quality = quality.copy()
             quality[edge] = edge_quality
-            unsettled[edge] = False
+            unsettled[edge] = edge_unsettled
             status[edge] |= np.where(outside, PointStatus.OUTSIDE, PointStatus.EDGE).astype(
                 np.uint8
             )
         status[bad] |= np.uint8(PointStatus.DEGENERATE)
-        status[(unsettled | ambiguous) & ~bad & inside] |= np.uint8(PointStatus.NOT_SETTLED)
+        status[(unsettled | ambiguous) & ~bad] |= np.uint8(PointStatus.NOT_SETTLED)
         quality = np.where(bad, 0.0, quality)
         status[~(quality >= self.min_quality) & ~bad] |= np.uint8(PointStatus.LOW_QUALITY)
         unconstrained = self._unconstrained[points]

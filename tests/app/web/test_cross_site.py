@@ -20,17 +20,8 @@ import pytest
 from rtcorr.app.web.controller import Controller
 
 SOURCE = "synthetic:?motion=translation&velocity_u=4&size=320x240&fps=50&noise=0.5"
-BROWSER_ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--host-resolver-rules=MAP evil.example 127.0.0.1, MAP rebind.example 127.0.0.1",
-]
+#: The attacker's names, resolved to this machine (no DNS is reached).
+RESOLVE = "--host-resolver-rules=MAP evil.example 127.0.0.1, MAP rebind.example 127.0.0.1"
 
 EVIL_PAGE = """<!doctype html>
 <html><head><meta charset="utf-8"><title>another site</title></head><body>
@@ -100,11 +91,13 @@ def evil(app):
 
 
 @pytest.fixture
-def browser(chromium: Path):
+def browser(chromium: Path, chromium_args: list[str]):
     from playwright.sync_api import sync_playwright
 
     playwright = sync_playwright().start()
-    launched = playwright.chromium.launch(executable_path=str(chromium), args=BROWSER_ARGS)
+    launched = playwright.chromium.launch(
+        executable_path=str(chromium), args=[*chromium_args, RESOLVE]
+    )
     yield launched
     launched.close()
     playwright.stop()

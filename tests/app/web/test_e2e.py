@@ -29,16 +29,6 @@ SOURCE = (
     "synthetic:?motion=harmonic+strain&amplitude_v=3&frequency=1&exx_rate=0.002"
     "&size=640x480&fps=25&noise=1"
 )
-BROWSER_ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
 
 
 @pytest.fixture
@@ -92,11 +82,11 @@ def gui(tmp_path: Path, web_extra: None):
 
 
 @pytest.fixture
-def page(chromium: Path):
+def page(chromium: Path, chromium_args: list[str]):
     from playwright.sync_api import sync_playwright
 
     playwright = sync_playwright().start()
-    browser = playwright.chromium.launch(executable_path=str(chromium), args=BROWSER_ARGS)
+    browser = playwright.chromium.launch(executable_path=str(chromium), args=chromium_args)
     context = browser.new_context(viewport={"width": 1400, "height": 950}, accept_downloads=True)
     made = context.new_page()
     errors: list[str] = []

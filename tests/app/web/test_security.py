@@ -261,11 +261,8 @@ def _end(process) -> str:
     return rest
 
 
-@pytest.mark.parametrize("given", [["--token", ""], ["--token", "short"]])
-def test_the_command_refuses_an_empty_or_short_token(
-    web_extra: None, tmp_path: Path, given: list[str]
-) -> None:
-    process, lines = _rtcorr_gui(tmp_path, *given)
+def _refused(process, lines: list[str]) -> str:
+    """Wait for ``rtcorr gui`` to exit with 2 (bad usage); return all it printed."""
     try:
         assert process.wait(timeout=30) == 2, lines
     finally:
@@ -273,6 +270,14 @@ def test_the_command_refuses_an_empty_or_short_token(
             process.kill()
     output = "".join(lines) + process.stdout.read()
     process.stdout.close()
+    return output
+
+
+@pytest.mark.parametrize("given", [["--token", ""], ["--token", "short"]])
+def test_the_command_refuses_an_empty_or_short_token(
+    web_extra: None, tmp_path: Path, given: list[str]
+) -> None:
+    output = _refused(*_rtcorr_gui(tmp_path, *given))
     assert "at least 16" in output
     assert "open http" not in output
 
@@ -326,14 +331,7 @@ def test_the_token_from_a_file_or_the_environment_is_not_in_ps(
 
 
 def test_no_token_is_for_the_loopback_only(web_extra: None, tmp_path: Path) -> None:
-    process, lines = _rtcorr_gui(tmp_path, "--no-token", "--host", "0.0.0.0")
-    try:
-        assert process.wait(timeout=30) == 2, lines
-    finally:
-        if process.poll() is None:
-            process.kill()
-    output = "".join(lines) + process.stdout.read()
-    process.stdout.close()
+    output = _refused(*_rtcorr_gui(tmp_path, "--no-token", "--host", "0.0.0.0"))
     assert "--no-token is for the loopback only" in output
 
 

@@ -31,6 +31,8 @@ from typing import Annotated, Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from rtcorr.app.web.security import send_problem
+
 __all__ = [
     "HISTORY_VALUES",
     "MAX_BODY",
@@ -210,20 +212,8 @@ def _too_large(most: int) -> str:
 
 
 async def _refuse(send: Send, status: int, detail: str) -> None:
-    body = json.dumps({"detail": detail}).encode()
-    await send(
-        {
-            "type": "http.response.start",
-            "status": status,
-            "headers": [
-                (b"content-type", b"application/json"),
-                (b"content-length", str(len(body)).encode()),
-                # The rest of the body is not read: the connection cannot serve another.
-                (b"connection", b"close"),
-            ],
-        }
-    )
-    await send({"type": "http.response.body", "body": body})
+    # The rest of the body is not read: the connection cannot serve another.
+    await send_problem(send, status, detail, [(b"connection", b"close")])
 
 
 # -- WebSocket messages ----------------------------------------------------------------

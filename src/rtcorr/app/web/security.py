@@ -48,6 +48,7 @@ __all__ = [
     "check_token",
     "is_loopback",
     "new_token",
+    "send_problem",
     "token_from",
 ]
 
@@ -214,6 +215,20 @@ def _split_host(value: str) -> tuple[str, int | None] | None:
     return host.lower(), port
 
 
+async def send_problem(
+    send: Send, status: int, detail: str, headers: Iterable[tuple[bytes, bytes]] = ()
+) -> None:
+    """Answer an HTTP request with ``{"detail": detail}`` before any route has run."""
+    body = json.dumps({"detail": detail}).encode()
+    start = [
+        (b"content-type", b"application/json"),
+        (b"content-length", str(len(body)).encode()),
+        *headers,
+    ]
+    await send({"type": "http.response.start", "status": status, "headers": start})
+    await send({"type": "http.response.body", "body": body})
+
+
 class SiteGuard:
     """ASGI middleware: Host, Origin and media-type checks, security headers on every answer.
 
@@ -313,19 +328,7 @@ class SiteGuard:
                 # Before the handshake is accepted, a close is answered as HTTP 403.
                 await send({"type": "websocket.close", "code": 1008, "reason": why[:120]})
                 return
-            body = json.dumps({"detail": why}).encode()
-            await send(
-                {
-                    "type": "http.response.start",
-                    "status": status,
-                    "headers": [
-                        (b"content-type", b"application/json"),
-                        (b"content-length", str(len(body)).encode()),
-                        *_HEADERS,
-                    ],
-                }
-            )
-            await send({"type": "http.response.body", "body": body})
+            await send_problem(send, status, why, _HEADERS)
             return
         if scope["type"] == "websocket":
             await self.app(scope, receive, send)
