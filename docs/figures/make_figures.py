@@ -145,10 +145,81 @@ def measure_figure() -> None:
         shutil.copy(f"{folder}/results/plot.png", HERE / "measure.png")
 
 
+def monitoring_figure() -> None:
+    """Draw the monitoring server's architecture: stations, uploads, queue, workers, views."""
+    from matplotlib.patches import FancyArrowPatch, FancyBboxPatch
+
+    figure, axes = plt.subplots(figsize=(10, 4.6))
+    axes.set_xlim(0, 10)
+    axes.set_ylim(0, 4.6)
+    axes.axis("off")
+    boxes = {
+        "stations": (0.1, 2.6, "stations\n(any tus client,\nrtcorr station)", "#dbe9f6"),
+        "uploads": (
+            2.4,
+            2.6,
+            "tus 1.0 uploads\n/api/v1/uploads\ntoken · checksum\nsize · image checks",
+            "#fde9d9",
+        ),
+        "store": (2.4, 0.4, "images/\ncontent-addressed\nby SHA-256", "#eeeeee"),
+        "db": (
+            4.9,
+            1.5,
+            "database\nSQLite or PostgreSQL\nsites · images · logs\njobs · results · alerts",
+            "#e2f0d9",
+        ),
+        "workers": (
+            7.4,
+            2.6,
+            "analysis workers\ntracker vs the site's\nreference (small mode)",
+            "#fff2cc",
+        ),
+        "alerts": (7.4, 0.4, "alert service\nhysteresis · webhooks\napprise · retries", "#f8d7da"),
+        "views": (4.9, 3.55, "dashboard · REST API · export\n(viewer token)", "#e4dfec"),
+    }
+    for x, y, text, colour in boxes.values():
+        axes.add_patch(
+            FancyBboxPatch((x, y), 2.1, 0.95, boxstyle="round,pad=0.05", fc=colour, ec="#555")
+        )
+        axes.text(x + 1.05, y + 0.475, text, ha="center", va="center", fontsize=8.5)
+
+    def arrow(a: tuple[float, float], b: tuple[float, float], label: str = "") -> None:
+        axes.add_patch(FancyArrowPatch(a, b, arrowstyle="-|>", mutation_scale=12, color="#333"))
+        if label:
+            axes.text(
+                (a[0] + b[0]) / 2,
+                (a[1] + b[1]) / 2 + 0.08,
+                label,
+                fontsize=7.5,
+                ha="center",
+                color="#333",
+            )
+
+    arrow((2.25, 3.07), (2.4, 3.07), "")
+    arrow((3.45, 2.6), (3.45, 1.4), "file")
+    arrow((4.55, 2.9), (4.9, 2.2), "image, log, job")
+    arrow((7.05, 2.2), (7.4, 2.9), "claim")
+    arrow((7.4, 2.75), (7.05, 2.05), "result")
+    arrow((8.45, 2.6), (8.45, 1.4), "notify")
+    arrow((7.4, 0.85), (7.05, 1.6), "events")
+    arrow((5.95, 2.5), (5.95, 3.55), "read")
+    axes.text(
+        0.15,
+        0.2,
+        "rtcorr server serve: one process (several on PostgreSQL)",
+        fontsize=8,
+        color="#555",
+    )
+    figure.tight_layout()
+    figure.savefig(HERE / "monitoring-architecture.png", dpi=110)
+    plt.close(figure)
+
+
 if __name__ == "__main__":
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         bias_figure()
         demo_figure()
         measure_figure()
-    print(f"wrote bias.png, demo.png and measure.png in {HERE}")
+        monitoring_figure()
+    print(f"wrote bias.png, demo.png, measure.png and monitoring-architecture.png in {HERE}")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from rtcorr.core.gauges import Point
@@ -760,6 +760,130 @@ if typer is not None:
             raise typer.Exit(2) from error
         for line in done.report_lines():
             typer.echo(line)
+
+    server = typer.Typer(
+        help="The monitoring server: stations upload images and logs; it measures, keeps, "
+        "alerts (docs/monitoring.md).",
+        no_args_is_help=True,
+        add_completion=False,
+    )
+    app.add_typer(server, name="server")
+    _data = typer.Option(..., "--data", help="The server's data folder (images, SQLite file).")
+    _db = typer.Option(
+        None,
+        "--db",
+        envvar="RTCORR_SERVER_DB",
+        help="Database URL: postgresql://USER@HOST[:PORT]/DB (default: SQLite in --data).",
+    )
+
+    def _server_command(work: Any) -> Any:
+        from rtcorr.app.monitor.server.commands import CommandError
+
+        try:
+            return work()
+        except CommandError as error:
+            typer.echo(f"rtcorr server: {error}", err=True)
+            raise typer.Exit(error.status) from error
+
+    @server.command("serve")
+    def server_serve(
+        data: Path = _data,
+        db: str | None = _db,
+        host: str = typer.Option("127.0.0.1", help="Address to listen on."),
+        port: int = typer.Option(8600, min=0, max=65535, help="TCP port."),
+        workers: int = typer.Option(1, min=0, max=16, help="Analysis threads in this process."),
+        allow_host: list[str] = typer.Option(
+            [], "--allow-host", help="Another host name served (a reverse proxy's); repeatable."
+        ),
+        max_upload_mb: float = typer.Option(64.0, min=0.001, help="Largest upload, MB."),
+    ) -> None:
+        """Receive uploads, analyse them, serve the dashboard and the API."""
+        from rtcorr.app.monitor.server import commands
+
+        _server_command(
+            lambda: commands.serve(
+                data,
+                db,
+                host=host,
+                port=port,
+                workers=workers,
+                allow_hosts=allow_host,
+                max_upload_mb=max_upload_mb,
+                announce=sys.stdout,
+            )
+        )
+
+    @server.command("add-site")
+    def server_add_site(
+        name: str = typer.Argument(..., help="The site: letters, digits, '_', '-', '.'."),
+        config: Path = typer.Option(..., help="SITE.toml: points, extensometers, alerts."),
+        data: Path = _data,
+        db: str | None = _db,
+        reference: Path | None = typer.Option(
+            None, help="The reference image (default: the first image received)."
+        ),
+        reference_captured_at: str | None = typer.Option(
+            None, help="When the reference was captured, ISO 8601 (default: the file's time)."
+        ),
+    ) -> None:
+        """Add a site, or change its config (its history is then analysed again)."""
+        from rtcorr.app.monitor.server import commands
+
+        for line in _server_command(
+            lambda: commands.add_site(
+                data,
+                db,
+                name,
+                config,
+                reference=reference,
+                reference_captured_at=reference_captured_at,
+            )
+        ):
+            typer.echo(line)
+
+    @server.command("add-station")
+    def server_add_station(
+        name: str = typer.Argument(..., help="The station."),
+        site: str = typer.Option(..., help="The site it uploads to."),
+        data: Path = _data,
+        db: str | None = _db,
+    ) -> None:
+        """Add a station; print its token as the last line (only its hash is kept)."""
+        from rtcorr.app.monitor.server import commands
+
+        for line in _server_command(lambda: commands.add_station(data, db, name, site)):
+            typer.echo(line)
+
+    @server.command("add-viewer")
+    def server_add_viewer(
+        name: str = typer.Argument(..., help="The viewer."),
+        data: Path = _data,
+        db: str | None = _db,
+    ) -> None:
+        """Add a reader of the dashboard and the API; print its token as the last line."""
+        from rtcorr.app.monitor.server import commands
+
+        for line in _server_command(lambda: commands.add_viewer(data, db, name)):
+            typer.echo(line)
+
+    @server.command("export")
+    def server_export(
+        site: str = typer.Argument(..., help="The site."),
+        data: Path = _data,
+        db: str | None = _db,
+        out: Path | None = typer.Option(
+            None, "--out", "-o", help="The file: .csv, or .h5 for HDF5 (default: CSV on stdout)."
+        ),
+        wait: float | None = typer.Option(
+            None, min=0.0, help="First wait up to SECONDS until every image is analysed."
+        ),
+    ) -> None:
+        """Write a site's series, one row per image in capture order."""
+        from rtcorr.app.monitor.server import commands
+
+        rows = _server_command(lambda: commands.export(data, db, site, out, wait, sys.stdout))
+        if out is not None:
+            typer.echo(f"{rows} rows of site {site!r} written to {out}", err=True)
 
     @app.command()
     def version() -> None:

@@ -241,12 +241,27 @@ class SiteGuard:
     any_ip : bool
         Serve any IP address in ``Host`` (a bind other than the loopback); else only
         loopback addresses.
+    bodies : callable, optional
+        ``bodies(method, path)``: the media types a state-changing request to that path
+        may carry, or None for the app's own rule (JSON, but for the config's TOML).
+    program : str
+        The command whose printed address the refusal of an unknown host points to.
     """
 
-    def __init__(self, app: App, hosts: Iterable[str], any_ip: bool = False) -> None:
+    def __init__(
+        self,
+        app: App,
+        hosts: Iterable[str],
+        any_ip: bool = False,
+        *,
+        bodies: Callable[[str, str], tuple[str, ...] | None] | None = None,
+        program: str = "rtcorr gui",
+    ) -> None:
         self.app = app
         self.hosts = frozenset(h.lower() for h in hosts)
         self.any_ip = any_ip
+        self.bodies = bodies
+        self.program = program
         # Host and Origin values seen, judged once (parsing them costs ~50 µs a request).
         self._hosts: dict[str, tuple[str, int | None] | None] = {}
         self._origins: dict[tuple[str, str], bool] = {}
@@ -273,8 +288,8 @@ class SiteGuard:
         if host is None:
             return 400, (
                 f"this server does not serve the host {raw_host[:60]!r}: open it by the "
-                "address rtcorr gui printed (a reverse proxy's name must be allowed with "
-                "--allow-host)"
+                f"address {self.program} printed (a reverse proxy's name must be allowed "
+                "with --allow-host)"
             )
         websocket = scope["type"] == "websocket"
         method = scope.get("method", "GET")
@@ -290,7 +305,8 @@ class SiteGuard:
             kind = headers.get(b"content-type")
             if kind is not None and path.startswith("/api/"):
                 media = kind.split(";")[0].strip().lower()
-                taken = _OTHER_BODIES.get((method, path), ("application/json",))
+                own = None if self.bodies is None else self.bodies(method, path)
+                taken = own or _OTHER_BODIES.get((method, path), ("application/json",))
                 if media not in taken:
                     return 415, (f"{method} {path} takes {' or '.join(taken)}, not {media[:40]!r}")
         return None

@@ -1,0 +1,1 @@
+"""Alembic's migrations of the monitoring server's database, applied at each start."""
