@@ -44,30 +44,13 @@ from typing import Any
 
 import numpy as np
 
-from rtcorr.app.monitor.scene import SiteScene
+from rtcorr.app.monitor.scene import SITE_CONFIG, SiteScene
+from rtcorr.app.monitor.server.admin import add_station, put_site
+from rtcorr.app.monitor.server.context import ServerContext
+from rtcorr.app.monitor.server.sites import parse_site_config
 
 RTCORR = str(Path(sys.executable).with_name("rtcorr"))
-SITE = """
-subset = 64
-upsample = 1000
-reference_point = "fixed"
-[[points]]
-name = "fixed"
-x = 80
-y = 80
-[[points]]
-name = "p1"
-x = 320
-y = 200
-[[points]]
-name = "p2"
-x = 480
-y = 360
-[[extensometers]]
-name = "crack"
-a = "p1"
-b = "p2"
-"""
+SITE = SITE_CONFIG
 START = datetime.datetime(2026, 1, 1, tzinfo=datetime.UTC)
 
 
@@ -86,60 +69,93 @@ def png(pixels: np.ndarray) -> bytes:
     return buffer.getvalue()
 
 
-def cli(*args: str) -> str:
-    done = subprocess.run([RTCORR, "server", *args], capture_output=True, text=True, check=False)
-    if done.returncode != 0:
-        raise SystemExit(done.stderr)
-    return done.stdout
+def cpu_s(pid: int) -> float:
+    """Return the CPU seconds (user + system) a process has used, from /proc."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def metadata(**items: str) -> str:
     return ",".join(f"{k} {base64.b64encode(v.encode()).decode()}" for k, v in items.items())
 
 
+async def upload(
+    client: Any, url: str, token: str, body: bytes, index: int, *, one_request: bool = True
+) -> None:
+    """Upload one file with tus: creation with the whole file (creation-with-upload).
+
+    Or creation then one PATCH; the file's SHA-1 in ``Upload-Checksum`` either way.
+    """
+    headers = {"Authorization": f"Bearer {token}", "Tus-Resumable": "1.0.0"}
+    sha1 = base64.b64encode(hashlib.sha1(body).digest()).decode()
+    carry = {
+        "Content-Type": "application/offset+octet-stream",
+        "Upload-Checksum": f"sha1 {sha1}",
+    }
+    created = await client.post(
+        f"{url}/api/v1/uploads/",
+        content=body if one_request else None,
+        headers={
+            **headers,
+            **(carry if one_request else {}),
+            "Upload-Length": str(len(body)),
+            "Upload-Metadata": metadata(
+                kind="image",
+                sha256=hashlib.sha256(body).hexdigest(),
+                captured_at=(START + datetime.timedelta(hours=index)).isoformat(),
+                filename=f"img_{index}.png",
+            ),
+        },
+    )
+    created.raise_for_status()
+    if one_request and created.headers.get("upload-offset") == str(len(body)):
+        return
+    location = created.headers["location"]
+    patched = await client.patch(
+        f"{url}{location}" if location.startswith("/") else location,
+        content=body,
+        headers={**headers, **carry, "Upload-Offset": "0"},
+    )
+    patched.raise_for_status()
+
+
 async def station(
-    client: Any, url: str, token: str, bodies: list[bytes], first: int, latencies: list[float]
+    client: Any,
+    url: str,
+    token: str,
+    bodies: list[bytes],
+    first: int,
+    latencies: list[float],
+    retries: list[str],
+    one_request: bool,
 ) -> int:
+    import httpx
+
     acknowledged = 0
     for k, body in enumerate(bodies):
         start = time.perf_counter()
-        headers = {"Authorization": f"Bearer {token}", "Tus-Resumable": "1.0.0"}
-        created = await client.post(
-            f"{url}/api/v1/uploads/",
-            headers={
-                **headers,
-                "Upload-Length": str(len(body)),
-                "Upload-Metadata": metadata(
-                    kind="image",
-                    sha256=hashlib.sha256(body).hexdigest(),
-                    captured_at=(START + datetime.timedelta(hours=first + k)).isoformat(),
-                    filename=f"img_{first + k}.png",
-                ),
-            },
-        )
-        created.raise_for_status()
-        location = created.headers["location"]
-        sha1 = base64.b64encode(hashlib.sha1(body).digest()).decode()
-        patched = await client.patch(
-            f"{url}{location}" if location.startswith("/") else location,
-            content=body,
-            headers={
-                **headers,
-                "Upload-Offset": "0",
-                "Content-Type": "application/offset+octet-stream",
-                "Upload-Checksum": f"sha1 {sha1}",
-            },
-        )
-        patched.raise_for_status()
+        for attempt in range(5):
+            try:
+                await upload(client, url, token, body, first + k, one_request=one_request)
+                break
+            except (httpx.TransportError, httpx.HTTPStatusError) as error:
+                # What a station does: send again; the server acknowledges a file it has.
+                retries.append(type(error).__name__)
+                if attempt == 4:
+                    raise
+                await asyncio.sleep(0.5)
         latencies.append(time.perf_counter() - start)
         acknowledged += 1
     return acknowledged
 
 
-async def stations(url: str, tokens: list[str], bodies: list[bytes], per: int) -> dict[str, Any]:
+async def stations(
+    url: str, tokens: list[str], bodies: list[bytes], per: int, one_request: bool
+) -> dict[str, Any]:
     import httpx
 
     latencies: list[float] = []
+    retries: list[str] = []
     limits = httpx.Limits(max_connections=len(tokens), max_keepalive_connections=len(tokens))
     async with httpx.AsyncClient(timeout=120, limits=limits) as client:
         start = time.perf_counter()
@@ -149,15 +165,22 @@ async def stations(url: str, tokens: list[str], bodies: list[bytes], per: int) -
                     client,
                     url,
                     token,
-                    [bodies[(s * per + k) % len(bodies)] for k in range(per)],
+                    bodies[s * per : (s + 1) * per],
                     s * per,
                     latencies,
+                    retries,
+                    one_request,
                 )
                 for s, token in enumerate(tokens)
             )
         )
         elapsed = time.perf_counter() - start
-    return {"acknowledged": sum(counts), "elapsed": elapsed, "latencies": latencies}
+    return {
+        "acknowledged": sum(counts),
+        "elapsed": elapsed,
+        "latencies": latencies,
+        "retries": retries,
+    }
 
 
 def reference_put(bodies: list[bytes], count: int, concurrency: int) -> float:
@@ -256,36 +279,46 @@ def main() -> None:
     parser.add_argument("--images", type=int, default=5, help="Images each station uploads.")
     parser.add_argument("--db", default=None)
     parser.add_argument("--workers", type=int, default=1, help="Analysis threads.")
+    parser.add_argument(
+        "--worker-process",
+        action="store_true",
+        help="Analyse in a process of its own (rtcorr server work), not in the server's.",
+    )
+    parser.add_argument(
+        "--two-requests",
+        action="store_true",
+        help="Creation, then a PATCH (as tuspy does), not creation-with-upload.",
+    )
     options = parser.parse_args()
 
     scene = SiteScene()
     shots = [scene.image(k).pixels for k in range(24)]
-    bodies = [png(p) for p in shots]
+    total = options.stations * options.images
+
+    def distinct(k: int) -> bytes:
+        # Each upload its own bytes (the same bytes twice are one image: idempotence),
+        # marked in a corner far from every subset.
+        pixels = shots[k % len(shots)].copy()
+        pixels[0, :4] = np.frombuffer(k.to_bytes(4, "little"), dtype=np.uint8)
+        return png(pixels)
+
+    bodies = [distinct(k) for k in range(total)]
     print(
         f"{options.stations} stations × {options.images} images of 640 × 480 "
         f"({statistics.mean(map(len, bodies)) / 1024:.0f} KiB PNG), {os.cpu_count()} cores"
     )
     with tempfile.TemporaryDirectory(prefix="bench-server-") as tmp:
         data = Path(tmp) / "data"
-        site = Path(tmp) / "site.toml"
-        site.write_text(SITE)
         db = ["--db", options.db] if options.db else []
-        tokens = []
-        for s in range(options.stations // 10 or 1):
-            cli("add-site", f"site{s}", "--config", str(site), "--data", str(data), *db)
+        context = ServerContext.open(data, options.db)
         sites = options.stations // 10 or 1
-        for s in range(options.stations):
-            tokens.append(
-                cli(
-                    "add-station",
-                    f"st{s}",
-                    "--site",
-                    f"site{s % sites}",
-                    "--data",
-                    str(data),
-                    *db,
-                ).splitlines()[-1]
-            )
+        config = parse_site_config(SITE)
+        for s in range(sites):
+            put_site(context, f"site{s}", config)
+        tokens = [
+            add_station(context, f"st{s}", f"site{s % sites}") for s in range(options.stations)
+        ]
+        context.db.close()
         port = free_port()
         server = subprocess.Popen(
             [
@@ -297,11 +330,17 @@ def main() -> None:
                 "--port",
                 str(port),
                 "--workers",
-                str(options.workers),
+                "0" if options.worker_process else str(options.workers),
                 *db,
             ],
             stdout=subprocess.DEVNULL,
         )
+        worker = None
+        if options.worker_process:
+            worker = subprocess.Popen(
+                [RTCORR, "server", "work", "--data", str(data), "--workers", "1", *db],
+                stdout=subprocess.DEVNULL,
+            )
         try:
             deadline = time.monotonic() + 30
             while time.monotonic() < deadline:
@@ -310,7 +349,17 @@ def main() -> None:
                     break
                 except OSError:
                     time.sleep(0.05)
-            run = asyncio.run(stations(f"http://127.0.0.1:{port}", tokens, bodies, options.images))
+            server_before, client_before = cpu_s(server.pid), time.process_time()
+            worker_before = cpu_s(worker.pid) if worker is not None else 0.0
+            run = asyncio.run(
+                stations(
+                    f"http://127.0.0.1:{port}",
+                    tokens,
+                    bodies,
+                    options.images,
+                    not options.two_requests,
+                )
+            )
             uploaded = run["acknowledged"]
             uploads_over = time.perf_counter()
             deadline = time.monotonic() + 600
@@ -320,26 +369,38 @@ def main() -> None:
                     break
                 time.sleep(0.5)
             finished = time.perf_counter()
+            server_cpu = cpu_s(server.pid) - server_before
+            if worker is not None:
+                server_cpu += cpu_s(worker.pid) - worker_before
+            client_cpu = time.process_time() - client_before
         finally:
-            server.send_signal(signal.SIGINT)
-            server.wait(timeout=30)
+            for process in (server, worker):
+                if process is not None:
+                    process.send_signal(signal.SIGINT)
+                    process.wait(timeout=30)
         latencies = sorted(run["latencies"])
         p = lambda q: latencies[min(len(latencies) - 1, int(q * len(latencies)))]  # noqa: E731
         print(
             f"uploads: {uploaded} acknowledged in {run['elapsed']:.1f} s = "
             f"{uploaded / run['elapsed']:.1f} uploads/s (target ≥ 50); latency p50 "
-            f"{1e3 * p(0.5):.0f} ms, p99 {1e3 * p(0.99):.0f} ms, max {1e3 * latencies[-1]:.0f} ms"
+            f"{1e3 * p(0.5):.0f} ms, p99 {1e3 * p(0.99):.0f} ms, max {1e3 * latencies[-1]:.0f} ms; "
+            f"{len(run['retries'])} retries ({', '.join(sorted(set(run['retries']))) or 'none'})"
         )
         print(
             f"analysis: {analysed} images at {rate:.1f} images/s while the queue held work "
             f"(target ≥ 20); the last {finished - uploads_over:.1f} s after the last upload"
         )
         print(
+            f"CPU: the server {1e3 * server_cpu / uploaded:.1f} ms an image (upload and "
+            f"analysis: {uploaded / server_cpu:.0f} images/s a core), the 200 stations "
+            f"{1e3 * client_cpu / uploaded:.1f} ms an upload, on the same 2 cores"
+        )
+        print(
             f"lost: {uploaded - images} (acknowledged, not stored); duplicated: "
             f"{images - distinct} stored twice, {twice} analysed twice"
         )
     decoded = [np.asarray(s) for s in shots]
-    put = reference_put(bodies, 400, 200)
+    put = reference_put(bodies, min(total, 1000), options.stations)
     print(f"reference: a bare PUT to disk (no tus, no checks, no database) {put:.0f} uploads/s")
     print(f"reference: the tracker alone {reference_tracker(decoded):.0f} images/s")
 

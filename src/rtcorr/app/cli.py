@@ -813,6 +813,17 @@ if typer is not None:
             )
         )
 
+    @server.command("work")
+    def server_work(
+        data: Path = _data,
+        db: str | None = _db,
+        workers: int = typer.Option(1, min=1, max=64, help="Analysis threads."),
+    ) -> None:
+        """Analyse the queue in a process of its own (beside serve --workers 0)."""
+        from rtcorr.app.monitor.server import commands
+
+        _server_command(lambda: commands.work(data, db, workers=workers, announce=sys.stdout))
+
     @server.command("add-site")
     def server_add_site(
         name: str = typer.Argument(..., help="The site: letters, digits, '_', '-', '.'."),

@@ -18,40 +18,15 @@ from typing import Any
 
 import pytest
 
+from rtcorr.app.monitor.scene import SITE_CONFIG
+
 pytest.importorskip("sqlalchemy", reason="the monitoring server needs the 'server' extra")
 pytest.importorskip("alembic", reason="the monitoring server needs the 'server' extra")
 pytest.importorskip("uvicorn", reason="the monitoring server needs the 'server' extra")
 
 #: The synthetic site: a stationary point for camera motion, two points on the moving
 #: part, an extensometer between them.
-SITE = """
-subset = 64
-upsample = 1000
-reference_point = "fixed"
-
-[[points]]
-name = "fixed"
-x = 80
-y = 80
-
-[[points]]
-name = "p1"
-x = 320
-y = 200
-
-[[points]]
-name = "p2"
-x = 480
-y = 360
-
-[[extensometers]]
-name = "crack"
-a = "p1"
-b = "p2"
-
-[monitoring]
-every_hours = 1
-"""
+SITE = SITE_CONFIG + "\n[monitoring]\nevery_hours = 1\n"
 
 
 def free_port() -> int:

@@ -18,6 +18,8 @@ from typing import Any
 
 import pytest
 
+from rtcorr.app.monitor.scene import SITE_CONFIG
+
 pytest.importorskip("sqlalchemy", reason="the monitoring server needs the 'server' extra")
 pytest.importorskip("alembic", reason="the monitoring server needs the 'server' extra")
 httpx = pytest.importorskip("httpx", reason="the monitoring server needs the 'server' extra")
@@ -40,31 +42,7 @@ from rtcorr.app.monitor.server.schema import (  # noqa: E402
 )
 from rtcorr.app.monitor.server.sites import parse_site_config  # noqa: E402
 
-POINTS = """
-subset = 48
-upsample = 100
-reference_point = "fixed"
-
-[[points]]
-name = "fixed"
-x = 80
-y = 80
-
-[[points]]
-name = "p1"
-x = 320
-y = 200
-
-[[points]]
-name = "p2"
-x = 480
-y = 360
-
-[[extensometers]]
-name = "crack"
-a = "p1"
-b = "p2"
-"""
+POINTS = SITE_CONFIG
 
 T0 = datetime.datetime(2024, 5, 1, 0, 0, 0)
 _sha = itertools.count()

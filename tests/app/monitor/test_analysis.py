@@ -148,7 +148,19 @@ def test_an_image_of_another_size_is_a_row_of_nan_with_the_reason(context: Serve
     assert any("differs from the reference" in w for w in row["warnings"])
 
 
-def test_workers_side_by_side_analyse_each_image_once(context: ServerContext) -> None:
+@pytest.fixture(params=["sqlite", "postgresql"])
+def any_context(request: pytest.FixtureRequest, tmp_path: Path) -> Any:
+    url = request.getfixturevalue("postgres_uri") if request.param == "postgresql" else None
+    context = ServerContext.open(tmp_path / "data", url)
+    put_site(context, "bridge", parse_site_config(STATIC))
+    add_station(context, "cam1", "bridge")
+    yield context
+    context.db.close()
+
+
+def test_workers_side_by_side_analyse_each_image_once(any_context: ServerContext) -> None:
+    # Each worker its own connection: on PostgreSQL the claim is FOR UPDATE SKIP LOCKED.
+    context = any_context
     scene = SiteScene(light=False)
     for k in range(16):
         store_image(context, scene.image(k).pixels, START + datetime.timedelta(hours=k))

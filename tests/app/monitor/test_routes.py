@@ -20,40 +20,15 @@ from typing import Any
 import numpy as np
 import pytest
 
+from rtcorr.app.monitor.scene import SITE_CONFIG
+
 httpx = pytest.importorskip("httpx")
 h5py = pytest.importorskip("h5py", reason="the monitoring server needs the 'server' extra")
 pytest.importorskip("PIL", reason="the monitoring server needs the 'server' extra")
 
 #: The site ``bridge`` as seeded (its second config: the fixture's is the first): a
 #: stationary point, two points on the moving part, an extensometer between them.
-SITE = """
-subset = 48
-upsample = 100
-reference_point = "fixed"
-
-[[points]]
-name = "fixed"
-x = 80
-y = 80
-
-[[points]]
-name = "p1"
-x = 320
-y = 200
-
-[[points]]
-name = "p2"
-x = 480
-y = 360
-
-[[extensometers]]
-name = "crack"
-a = "p1"
-b = "p2"
-
-[monitoring]
-every_hours = 1
-"""
+SITE = SITE_CONFIG + "\n[monitoring]\nevery_hours = 1\n"
 #: Two alert rules of ``bridge``, with no target: nothing is ever sent.
 ALERTS = """
 [[alerts]]
@@ -351,7 +326,7 @@ def test_the_sites_their_state_and_an_unknown_site(api: Any, seeded: Seeded) -> 
     ]
     assert detail["extensometers"] == [{"name": "crack", "a": "p1", "b": "p2"}]
     assert detail["reference_point"] == "fixed"
-    assert detail["subset"] == 48
+    assert detail["subset"] == 64
     assert detail["unit"] == "px"
     assert "battery_below = 11.5" in detail["config"]
     assert detail["config_error"] is None
@@ -499,3 +474,30 @@ def test_logs_alerts_deliveries_and_the_schema(api: Any, seeded: Seeded) -> None
     # The page and its assets are not part of the API.
     assert "/" not in paths
     assert not any(path.startswith("/static") for path in paths)
+
+
+def test_another_sites_page_and_a_name_that_is_not_ours_are_refused(monitor: Any) -> None:
+    # A page of another site the viewer has open sends the viewer's requests with its own
+    # Origin; a DNS rebinding sends a Host of its own: both are refused before any route,
+    # uploads included, whatever the token.
+    with httpx.Client(base_url=monitor.url) as client:
+        foreign = client.get(
+            "/api/v1/sites", headers={**monitor.viewer_headers(), "Origin": "http://evil.test"}
+        )
+        assert foreign.status_code == 403
+        upload = client.post(
+            "/api/v1/uploads/",
+            headers={
+                **monitor.station_headers(),
+                "Origin": "http://evil.test",
+                "Upload-Length": "10",
+            },
+        )
+        assert upload.status_code == 403
+        rebound = client.get(
+            "/api/v1/sites", headers={**monitor.viewer_headers(), "Host": "evil.test:8600"}
+        )
+        assert rebound.status_code == 400
+        own = client.get("/api/v1/sites", headers=monitor.viewer_headers())
+        assert own.status_code == 200
+        assert "frame-ancestors 'none'" in own.headers["content-security-policy"]

@@ -28,10 +28,27 @@ import numpy.typing as npt
 
 from rtcorr.core.synthetic import Specimen
 
-__all__ = ["POINTS", "SceneImage", "SiteScene"]
+__all__ = ["POINTS", "SITE_CONFIG", "SceneImage", "SiteScene"]
 
 #: The scene's points: (x, y) of the stable rock, the creeping block, the block beyond.
 POINTS = {"fixed": (80.0, 80.0), "p1": (320.0, 200.0), "p2": (480.0, 360.0)}
+#: A site's measurement of the scene (SITE.toml without its [monitoring] and alerts): the
+#: rock's point takes the shake out, the crack is an extensometer across it.
+SITE_CONFIG = (
+    """subset = 64
+upsample = 1000
+reference_point = "fixed"
+"""
+    + "".join(
+        f'\n[[points]]\nname = "{name}"\nx = {x:g}\ny = {y:g}\n' for name, (x, y) in POINTS.items()
+    )
+    + """
+[[extensometers]]
+name = "crack"
+a = "p1"
+b = "p2"
+"""
+)
 _DAY_S = 86400.0
 
 

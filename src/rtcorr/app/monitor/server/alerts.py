@@ -971,6 +971,12 @@ class AlertService:
         Seconds between two rounds over every site.
     client : httpx.Client, optional
         The webhooks' client (one of the service's own by default).
+    settle_s : float
+        Seconds a notified round waits for more notices before it judges: a burst of
+        results (a station's backlog, a re-analysis) is judged once, not once a result.
+    retry_s : float
+        Seconds between two looks for due messages when no event was made (their retries
+        are 10 s apart at the least).
     """
 
     def __init__(
@@ -979,9 +985,13 @@ class AlertService:
         *,
         period_s: float = 30.0,
         client: httpx.Client | None = None,
+        settle_s: float = 0.5,
+        retry_s: float = 5.0,
     ) -> None:
         self.context = context
         self.period_s = float(period_s)
+        self.settle_s = float(settle_s)
+        self.retry_s = float(retry_s)
         self._client = client
         self._woken: set[int] = set()
         self._lock = threading.Lock()
@@ -1018,33 +1028,39 @@ class AlertService:
         with self.context.db.begin() as connection:
             return list(connection.execute(select(sites.c.id).order_by(sites.c.id)).scalars())
 
-    def _evaluate(self, site_ids: Iterable[int]) -> None:
+    def _evaluate(self, site_ids: Iterable[int]) -> int:
+        events = 0
         for site_id in site_ids:
             if self._stop.is_set():
-                return
+                break
             try:
-                evaluate_site(self.context, site_id)
+                events += len(evaluate_site(self.context, site_id))
             except Exception:  # one site's trouble (a bad config, the database away)
                 log.exception("alerts of site %d could not be judged", site_id)
+        return events
 
     def _run(self) -> None:
         client = self._client or _client()
         due = time.monotonic()
+        deliveries = due
         try:
             while not self._stop.is_set():
+                if time.monotonic() < due:
+                    self._stop.wait(self.settle_s)  # a notice: let the burst come in
                 with self._lock:
                     woken, self._woken = self._woken, set()
                 try:
                     if time.monotonic() >= due:
                         due = time.monotonic() + self.period_s
-                        self._evaluate(self._sites())
+                        events = self._evaluate(self._sites())
                     else:
-                        self._evaluate(sorted(woken))
-                    if not self._stop.is_set():
+                        events = self._evaluate(sorted(woken))
+                    if not self._stop.is_set() and (events or time.monotonic() >= deliveries):
+                        deliveries = time.monotonic() + self.retry_s
                         deliver_due(self.context, client=client, stop=self._stop)
                 except Exception:  # never the end of the thread: next round
                     log.exception("alert service: round failed")
-                self._wake.wait(max(0.0, due - time.monotonic()))
+                self._wake.wait(max(0.0, min(due, deliveries) - time.monotonic()))
                 self._wake.clear()
         finally:
             if self._client is None:

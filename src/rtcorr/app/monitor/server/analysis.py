@@ -23,22 +23,21 @@ import math
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 from sqlalchemy import select
 
 from rtcorr.app.monitor.server.context import ServerContext
+from rtcorr.app.monitor.server.ingest import read_grey
 from rtcorr.app.monitor.server.queue import Job
 from rtcorr.app.monitor.server.schema import images, sites
 from rtcorr.app.monitor.server.sites import parse_site_config
 from rtcorr.app.pipeline import Measurer
 from rtcorr.core.errors import RtcorrError
-from rtcorr.io.sources import Frame, to_grey
-from rtcorr.io.sources.images import read_image
+from rtcorr.io.sources import Frame
 
-__all__ = ["Analyser", "AnalysisError", "read_grey"]
+__all__ = ["Analyser", "AnalysisError"]
 
 #: Trackers kept, one per (site, version, reference): a few sites' subsets' spectra.
 _KEPT = 16
@@ -46,12 +45,6 @@ _KEPT = 16
 
 class AnalysisError(RtcorrError, RuntimeError):
     """An image that cannot be analysed: gone from the store, undecodable, another size."""
-
-
-def read_grey(path: Path) -> np.ndarray[Any, Any]:
-    """Decode a stored image as a 2-D grey array (colour is converted, dtype kept)."""
-    image = read_image(path)
-    return image if image.ndim == 2 else to_grey(image)
 
 
 @dataclass
@@ -73,7 +66,7 @@ class Analyser:
         self._lock = threading.Lock()
 
     def _image(self, image_id: int) -> Any:
-        with self.context.db.begin() as connection:
+        with self.context.db.read() as connection:
             row = connection.execute(
                 select(
                     images.c.sha256, images.c.captured_at, images.c.width, images.c.height
@@ -84,6 +77,9 @@ class Analyser:
         return row
 
     def _pixels(self, sha256: str) -> np.ndarray[Any, Any]:
+        decoded = self.context.decoded.take(sha256)
+        if decoded is not None:
+            return decoded  # type: ignore[no-any-return]
         path = self.context.store.find(sha256)
         if path is None:
             raise AnalysisError(f"image {sha256} is missing from the store")
@@ -93,7 +89,7 @@ class Analyser:
             raise AnalysisError(f"image {sha256} cannot be decoded: {error}") from None
 
     def _tracker(self, site_id: int, version: int) -> _SiteTracker:
-        with self.context.db.begin() as connection:
+        with self.context.db.read() as connection:
             site = connection.execute(
                 select(sites.c.config, sites.c.version, sites.c.reference_image_id).where(
                     sites.c.id == site_id

@@ -70,7 +70,7 @@ def station_of(context: ServerContext, request: Request) -> Station:
         401 without a token or with one that is no station's.
     """
     digest = hash_token(bearer(request))
-    with context.db.begin() as connection:
+    with context.db.read() as connection:
         row = connection.execute(
             select(stations.c.id, stations.c.name, stations.c.site_id, sites.c.name.label("site"))
             .join(sites, sites.c.id == stations.c.site_id)
@@ -91,7 +91,7 @@ def viewer_of(context: ServerContext, request: Request) -> Viewer:
         nothing).
     """
     digest = hash_token(bearer(request))
-    with context.db.begin() as connection:
+    with context.db.read() as connection:
         row = connection.execute(
             select(viewers.c.id, viewers.c.name).where(viewers.c.token_hash == digest)
         ).first()

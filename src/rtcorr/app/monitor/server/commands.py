@@ -26,6 +26,7 @@ __all__ = [
     "export",
     "open_context",
     "serve",
+    "work",
 ]
 
 
@@ -87,6 +88,40 @@ def serve(
     try:
         uvicorn.run(app, host=host, port=port, log_level="warning", timeout_graceful_shutdown=10)
     finally:
+        context.db.close()
+
+
+def work(data: Path, db: str | None, *, workers: int, announce: IO[str]) -> None:
+    """Analyse the queue in this process until interrupted (beside ``serve --workers 0``).
+
+    Jobs a dead worker left running are taken back once their lease is over
+    (`~rtcorr.app.monitor.server.queue.LEASE_S`); the alerts of the results are judged by
+    the server's alert service at its next round.
+    """
+    import signal
+    import threading
+
+    from rtcorr.app.monitor.server.analysis import Analyser
+    from rtcorr.app.monitor.server.queue import recover
+    from rtcorr.app.monitor.server.worker import Worker
+
+    context = open_context(data, db)
+    stop = threading.Event()
+    for name in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(name, lambda *_: stop.set())
+    recover(context.db)
+    analyser = Analyser(context)
+    running = [Worker(context, analyser).start() for _ in range(workers)]
+    announce.write(
+        f"rtcorr server work: {workers} analysis worker{'s' if workers != 1 else ''} on "
+        f"{Path(data).resolve()} ({'PostgreSQL' if context.db.is_postgresql else 'SQLite'})\n"
+    )
+    announce.flush()
+    try:
+        stop.wait()
+    finally:
+        for worker in running:
+            worker.stop()
         context.db.close()
 
 

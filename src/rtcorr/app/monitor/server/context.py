@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from rtcorr.app.monitor.server.database import Database
-from rtcorr.app.monitor.server.store import ImageStore
+from rtcorr.app.monitor.server.store import DecodedImages, ImageStore
 
 __all__ = ["Limits", "ServerContext"]
 
@@ -50,6 +50,7 @@ class ServerContext:
     db: Database
     store: ImageStore
     limits: Limits = field(default_factory=Limits)
+    decoded: DecodedImages = field(default_factory=DecodedImages)
 
     @classmethod
     def open(

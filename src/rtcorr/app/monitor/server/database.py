@@ -127,7 +127,11 @@ class Database:
 
 def _engine(url: str) -> Engine:
     if url.startswith("sqlite"):
-        engine = create_engine(url, connect_args={"timeout": SQLITE_BUSY_S})
+        # As many connections as the request threads (AnyIO's 40) and the workers: a
+        # thread waits on SQLite's lock, never on the pool.
+        engine = create_engine(
+            url, connect_args={"timeout": SQLITE_BUSY_S}, pool_size=48, max_overflow=16
+        )
 
         @event.listens_for(engine, "connect")
         def _pragmas(connection: Any, _record: Any) -> None:

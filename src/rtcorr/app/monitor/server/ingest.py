@@ -54,6 +54,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from sqlalchemy import Connection, insert, select, update
 from sqlalchemy.exc import IntegrityError
 
@@ -63,6 +64,8 @@ from rtcorr.app.monitor.server.queue import enqueue
 from rtcorr.app.monitor.server.schema import images, logs, naive_utc, now, sites
 from rtcorr.app.monitor.server.store import sha256_of
 from rtcorr.core.errors import InvalidInputError
+from rtcorr.io.sources import to_grey
+from rtcorr.io.sources.images import read_image
 
 __all__ = [
     "IMAGE_FORMATS",
@@ -252,6 +255,18 @@ def _check_hash(path: Path, meta: UploadMetadata) -> None:
 
 
 def check_image(path: Path, limits: Limits) -> tuple[int, int, str]:
+    """Check that a file is an image the server takes (`decode_image` without the pixels)."""
+    width, height, suffix, _pixels = decode_image(path, limits)
+    return width, height, suffix
+
+
+def read_grey(path: Path) -> np.ndarray[Any, Any]:
+    """Decode an image file as a 2-D grey array (colour is converted, dtype kept)."""
+    image = read_image(path)
+    return image if image.ndim == 2 else to_grey(image)
+
+
+def decode_image(path: Path, limits: Limits) -> tuple[int, int, str, np.ndarray[Any, Any]]:
     """Check that a file is an image the server takes, decoding it once.
 
     Parameters
@@ -263,9 +278,9 @@ def check_image(path: Path, limits: Limits) -> tuple[int, int, str]:
 
     Returns
     -------
-    tuple of (int, int, str)
-        The image's width, height, and its suffix in the store (``.png``, ``.tif``,
-        ``.jpg``, ``.bmp``).
+    tuple of (int, int, str, ndarray)
+        The image's width, height, its suffix in the store (``.png``, ``.tif``, ``.jpg``,
+        ``.bmp``) and its grey pixels, as the analysis reads them (`read_grey`).
 
     Raises
     ------
@@ -293,7 +308,8 @@ def check_image(path: Path, limits: Limits) -> tuple[int, int, str]:
                     "smaller image",
                 )
             suffix = IMAGE_FORMATS[image.format]
-            image.load()
+        # Decoded as the analysis decodes it: what it will read is proved readable.
+        pixels = read_grey(path)
     except IngestError:
         raise
     except (Image.DecompressionBombError, Image.DecompressionBombWarning) as error:
@@ -314,7 +330,7 @@ def check_image(path: Path, limits: Limits) -> tuple[int, int, str]:
             f"the image cannot be decoded ({str(error)[:120]}): the file is truncated or "
             "damaged; send it again",
         ) from None
-    return width, height, suffix
+    return width, height, suffix, pixels
 
 
 def _check_log_size(path: Path, max_bytes: int) -> None:
@@ -387,7 +403,7 @@ def ingest_upload(
     limits = context.limits
     received_at = now()
     flag = _future_flag(meta.captured_at, received_at, limits.future_tolerance_s)
-    with context.db.begin() as connection:
+    with context.db.read() as connection:
         known = stored_id(connection, meta.kind, site_id, meta.sha256)
     if known is not None:
         # A retry of a file stored: nothing read, nothing stored twice.
@@ -403,8 +419,9 @@ def ingest_upload(
         path.unlink(missing_ok=True)
         return _result("log", row_id, created, flag if created else None)
     _check_hash(path, meta)
-    width, height, suffix = check_image(path, limits)
-    context.store.put(path, meta.sha256, suffix)
+    width, height, suffix, pixels = decode_image(path, limits)
+    # The upload's bytes were flushed to disk before its last offset was committed.
+    context.store.put(path, meta.sha256, suffix, synced=True)
     values = {
         "site_id": site_id,
         "station_id": station_id,
@@ -435,6 +452,8 @@ def ingest_upload(
             .where(sites.c.id == site_id, sites.c.reference_image_id.is_(None))
             .values(reference_image_id=image_id)
         )
+    # Its analysis, soon, in this process, finds the pixels decoded.
+    context.decoded.put(meta.sha256, pixels)
     return _result("image", image_id, True, flag)
 
 

@@ -9,9 +9,12 @@ from __future__ import annotations
 import hashlib
 import os
 import re
+import threading
+from collections import OrderedDict
 from pathlib import Path
+from typing import Any
 
-__all__ = ["ImageStore", "sha256_of"]
+__all__ = ["DecodedImages", "ImageStore", "sha256_of"]
 
 _HEX = re.compile(r"[0-9a-f]{64}")
 
@@ -60,17 +63,62 @@ class ImageStore:
                 return candidate
         return None
 
-    def put(self, source: Path, sha256: str, suffix: str) -> Path:
+    def put(self, source: Path, sha256: str, suffix: str, *, synced: bool = False) -> Path:
         """Move a complete, checked file into the store (atomically); return its path.
 
-        A file already stored under `sha256` is kept and `source` removed.
+        A file already stored under `sha256` is kept and `source` removed. `synced`: the
+        caller has flushed `source` to disk already (an upload, at its last offset).
         """
         target = self.path(sha256, suffix)
         if target.exists():
             source.unlink(missing_ok=True)
             return target
         target.parent.mkdir(parents=True, exist_ok=True)
-        with open(source, "rb+") as f:
-            os.fsync(f.fileno())
+        if not synced:
+            with open(source, "rb+") as f:
+                os.fsync(f.fileno())
         os.replace(source, target)
         return target
+
+
+class DecodedImages:
+    """Images just decoded by the upload's checks, kept for their analysis (once each).
+
+    An upload is decoded to prove it is an image; its analysis, a moment later in the same
+    process, takes the pixels from here instead of decoding the file again (a 640 × 480
+    PNG: 4 ms, a fifth of the server's work on it). Bounded: the oldest go first, so a
+    worker far behind decodes from the store as a worker of another process does.
+
+    Parameters
+    ----------
+    max_bytes : int
+        The pixels kept, at most.
+    """
+
+    def __init__(self, max_bytes: int = 64 * 1024 * 1024) -> None:
+        self.max_bytes = max_bytes
+        self._kept: OrderedDict[str, Any] = OrderedDict()
+        self._bytes = 0
+        self._lock = threading.Lock()
+
+    def put(self, sha256: str, pixels: Any) -> None:
+        """Keep an image's pixels (not if they alone are over the bound)."""
+        size = int(pixels.nbytes)
+        if size > self.max_bytes:
+            return
+        with self._lock:
+            if sha256 in self._kept:
+                return
+            self._kept[sha256] = pixels
+            self._bytes += size
+            while self._bytes > self.max_bytes:
+                _, oldest = self._kept.popitem(last=False)
+                self._bytes -= int(oldest.nbytes)
+
+    def take(self, sha256: str) -> Any | None:
+        """Return an image's pixels and forget them; None when they are not kept."""
+        with self._lock:
+            pixels = self._kept.pop(sha256, None)
+            if pixels is not None:
+                self._bytes -= int(pixels.nbytes)
+            return pixels

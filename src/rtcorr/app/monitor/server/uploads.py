@@ -296,7 +296,7 @@ def router(context: ServerContext) -> APIRouter:
             raise _problem(error.status_code, str(error.detail), error.headers) from None
 
     def load(upload_id: str) -> RowMapping | None:
-        with context.db.begin() as connection:
+        with context.db.read() as connection:
             return (
                 connection.execute(select(uploads).where(uploads.c.id == upload_id))
                 .mappings()
