@@ -12,6 +12,7 @@ import contextlib
 from collections.abc import AsyncIterator, Iterable
 from typing import Any
 
+import anyio.to_thread
 from fastapi import FastAPI
 
 from rtcorr.app.monitor.server import alerts, dashboard, routes, uploads
@@ -21,7 +22,10 @@ from rtcorr.app.monitor.server.queue import recover
 from rtcorr.app.monitor.server.worker import Worker
 from rtcorr.app.web.security import SiteGuard, allowed_hosts, is_loopback
 
-__all__ = ["create_app"]
+__all__ = ["REQUEST_THREADS", "create_app"]
+
+#: Threads that serve the requests' blocking work.
+REQUEST_THREADS = 8
 
 
 def _bodies(method: str, path: str) -> tuple[str, ...] | None:
@@ -57,6 +61,9 @@ def create_app(
 
     @contextlib.asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
+        # Request threads: hashing, decoding and the database. SQLite takes one writer at
+        # a time and the interpreter one thread: more threads than this only contend.
+        anyio.to_thread.current_default_thread_limiter().total_tokens = REQUEST_THREADS
         running: list[Any] = []
         if background:
             # Jobs a killed server left running: all of them where this is the only process

@@ -30,6 +30,7 @@ __all__ = [
     "MAX_ATTEMPTS",
     "Job",
     "claim",
+    "claim_many",
     "enqueue",
     "enqueue_site",
     "fail",
@@ -89,33 +90,46 @@ def claim(db: Database, worker: str) -> Job | None:
     Jobs of a version that is no longer its site's (the config changed again) are left
     pending and never claimed: their results would be read by no one.
     """
+    taken = claim_many(db, worker, 1)
+    return taken[0] if taken else None
+
+
+def claim_many(db: Database, worker: str, most: int) -> list[Job]:
+    """Take up to `most` of the oldest pending jobs at once (`claim`), in one transaction.
+
+    A worker that takes a few at a time spends one write transaction on them instead of
+    one each; those it has not finished when it dies are taken back like any other.
+    """
     current = and_(
         jobs.c.state == "pending",
         images.c.id == jobs.c.image_id,
         sites.c.id == images.c.site_id,
         sites.c.version == jobs.c.version,
     )
-    candidate = (
+    candidates = (
         select(jobs.c.id, jobs.c.image_id, jobs.c.version, images.c.site_id, jobs.c.attempts)
         .select_from(jobs.join(images, images.c.id == jobs.c.image_id).join(sites))
         .where(current)
         .order_by(jobs.c.id)
-        .limit(1)
+        .limit(most)
     )
     if db.is_postgresql:
-        candidate = candidate.with_for_update(skip_locked=True, of=jobs)
+        candidates = candidates.with_for_update(skip_locked=True, of=jobs)
     with db.begin() as connection:
-        row = connection.execute(candidate).first()
-        if row is None:
-            return None
+        rows = {row.id: row for row in connection.execute(candidates)}
+        if not rows:
+            return []
         taken = connection.execute(
             update(jobs)
-            .where(jobs.c.id == row.id, jobs.c.state == "pending")
+            .where(jobs.c.id.in_(rows), jobs.c.state == "pending")
             .values(state="running", worker=worker, claimed_at=now(), attempts=jobs.c.attempts + 1)
-        )
-        if taken.rowcount != 1:
-            return None
-    return Job(row.id, row.image_id, row.version, row.site_id, row.attempts + 1)
+            .returning(jobs.c.id)
+        ).scalars()
+        ids = sorted(taken)
+    return [
+        Job(job, rows[job].image_id, rows[job].version, rows[job].site_id, rows[job].attempts + 1)
+        for job in ids
+    ]
 
 
 def finish(db: Database, job: Job, row: dict[str, Any]) -> bool:

@@ -16,13 +16,15 @@ from collections.abc import Callable
 
 from rtcorr.app.monitor.server.analysis import Analyser, AnalysisError
 from rtcorr.app.monitor.server.context import ServerContext
-from rtcorr.app.monitor.server.queue import claim, fail, finish, worker_name
+from rtcorr.app.monitor.server.queue import Job, claim_many, fail, finish, worker_name
 
 __all__ = ["Worker"]
 
 log = logging.getLogger("rtcorr.server")
 #: Seconds an idle worker waits before it looks at the queue again (unless woken).
 IDLE_S = 0.5
+#: Jobs a worker takes at once: one write transaction for several claims.
+BATCH = 4
 
 
 class Worker:
@@ -71,25 +73,30 @@ class Worker:
             self._thread.join(timeout=60)
 
     def run_once(self) -> bool:
-        """Analyse one job if there is one; return whether there was."""
-        job = claim(self.context.db, self.name)
-        if job is None:
-            return False
+        """Analyse the next jobs if there are any (up to `BATCH`); return whether there were."""
+        taken = claim_many(self.context.db, self.name, BATCH)
+        for job in taken:
+            if self._stop.is_set():
+                # Left running: taken back at the next start, or by another after its lease.
+                break
+            self._analyse(job)
+        return bool(taken)
+
+    def _analyse(self, job: Job) -> None:
         try:
             row = self.analyser.analyse(job)
         except AnalysisError as error:
             log.warning("image %d: %s", job.image_id, error)
             fail(self.context.db, job, str(error))
-            return True
+            return
         except Exception as error:  # a bug must not stop the queue: recorded on the job
             log.exception("image %d: analysis failed", job.image_id)
             fail(self.context.db, job, f"{type(error).__name__}: {error}")
-            return True
+            return
         if finish(self.context.db, job, row):
             self.analysed += 1
             if self.on_result is not None:
                 self.on_result(job.site_id)
-        return True
 
     def _run(self) -> None:
         while not self._stop.is_set():

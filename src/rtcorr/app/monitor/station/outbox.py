@@ -1,0 +1,319 @@
+"""The outbox: what a station captured and has not yet seen the server acknowledge.
+
+A folder on the station's own disk, content-addressed::
+
+    OUTBOX/
+        <sha256>.png            an image, named by the SHA-256 of its bytes
+        <sha256>.json           a health log, the same
+        <sha256>.meta.json      its sidecar: kind, captured_at, boot_id, monotonic_s,
+                                clock_synced, filename, size, upload_url, attempts...
+        rejected/               files the server refused (422, 413, 400), sidecar with
+                                the reason: kept for a person, never sent again
+        state.json              the last sync, the last errors (``rtcorr station status``)
+        .tmp/                   files being written (removed at the next open)
+        .lock                   held by the one session that syncs
+
+Every file is written to ``.tmp/``, flushed (``fsync``), renamed into place and the
+folder flushed, so a power cut leaves either the whole file or none of it; the data file
+before its sidecar. At `Outbox.open` a temporary file is removed, a sidecar without its
+data (a removal cut short: its file was acknowledged) is removed, and a data file without
+its sidecar (a capture cut short between the two renames) gets a sidecar that says so,
+its ``captured_at`` the file's modification time. A file leaves the outbox only once the
+server acknowledged its hash (`Outbox.remove`, data before sidecar).
+
+A clock gone backwards cannot overwrite anything: names are hashes, not times; the same
+bytes captured twice are one file.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime
+import hashlib
+import json
+import os
+import re
+import uuid
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+__all__ = ["SIDECAR", "Entry", "Outbox", "atomic_write", "fsync_dir"]
+
+#: The suffix of a sidecar.
+SIDECAR = ".meta.json"
+_NAME = re.compile(r"^(?P<sha>[0-9a-f]{64})(?P<ext>\.[a-z0-9]{1,8})$")
+
+
+def fsync_dir(folder: Path) -> None:
+    """Flush a folder's entries (a rename is durable only then)."""
+    try:
+        descriptor = os.open(folder, os.O_RDONLY)
+    except OSError:  # pragma: no cover - a system whose folders cannot be opened
+        return
+    try:
+        os.fsync(descriptor)
+    except OSError:  # pragma: no cover - some file systems refuse fsync on a folder
+        pass
+    finally:
+        os.close(descriptor)
+
+
+def atomic_write(path: Path, data: bytes, tmp: Path | None = None) -> None:
+    """Write `data` as `path`: into a temporary file, flushed, renamed, folder flushed.
+
+    Parameters
+    ----------
+    path : Path
+        The file written.
+    data : bytes
+        Its bytes.
+    tmp : Path, optional
+        The folder of the temporary file (on the same file system); `path`'s own by
+        default.
+    """
+    folder = tmp if tmp is not None else path.parent
+    folder.mkdir(parents=True, exist_ok=True)
+    temporary = folder / f".{path.name}.{uuid.uuid4().hex}.tmp"
+    try:
+        with open(temporary, "wb") as file:
+            file.write(data)
+            file.flush()
+            os.fsync(file.fileno())
+        os.replace(temporary, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            temporary.unlink()
+        raise
+    fsync_dir(path.parent)
+
+
+@dataclass
+class Entry:
+    """A file that waits in the outbox and its sidecar.
+
+    Parameters
+    ----------
+    path : Path
+        The data file, ``<sha256><ext>``.
+    meta : dict
+        The sidecar's document.
+    """
+
+    path: Path
+    meta: dict[str, Any]
+
+    @property
+    def sha256(self) -> str:
+        """The SHA-256 of the file: its name."""
+        return self.path.name[:64]
+
+    @property
+    def kind(self) -> str:
+        """``image`` or ``log``."""
+        return str(self.meta["kind"])
+
+    @property
+    def size(self) -> int:
+        """The file's bytes."""
+        return int(self.meta.get("size") or self.path.stat().st_size)
+
+    @property
+    def sidecar(self) -> Path:
+        """The sidecar's path."""
+        return self.path.with_name(self.sha256 + SIDECAR)
+
+
+class Outbox:
+    """A station's outbox folder (see the module's docstring).
+
+    Parameters
+    ----------
+    root : Path
+        The folder; made when missing.
+    """
+
+    def __init__(self, root: Path) -> None:
+        self.root = Path(root)
+        self.tmp = self.root / ".tmp"
+        self.rejected_dir = self.root / "rejected"
+
+    @classmethod
+    def open(cls, root: Path) -> Outbox:
+        """Open (make) an outbox and repair what a power cut left; see the module."""
+        outbox = cls(root)
+        outbox.root.mkdir(parents=True, exist_ok=True)
+        outbox.tmp.mkdir(exist_ok=True)
+        outbox.recover()
+        return outbox
+
+    # -- writing --------------------------------------------------------------------
+
+    def put(self, data: bytes, kind: str, ext: str, meta: dict[str, Any]) -> Entry:
+        """Put a file in the outbox, durable before this returns.
+
+        Parameters
+        ----------
+        data : bytes
+            The file's bytes.
+        kind : str
+            ``image`` or ``log``.
+        ext : str
+            Its suffix, ``.png``, ``.json``...
+        meta : dict
+            The capture's metadata (``captured_at``, ``boot_id``, ``clock_synced``...).
+
+        Returns
+        -------
+        Entry
+            The entry; the one already there if these bytes wait already.
+        """
+        sha = hashlib.sha256(data).hexdigest()
+        path = self.root / f"{sha}{ext.lower()}"
+        sidecar = self.root / f"{sha}{SIDECAR}"
+        if path.exists() and sidecar.exists():
+            existing = self._read_sidecar(sidecar)
+            if existing is not None:
+                return Entry(path, existing)
+        document = {**meta, "kind": kind, "sha256": sha, "size": len(data), "file": path.name}
+        if not path.exists():
+            atomic_write(path, data, self.tmp)
+        atomic_write(sidecar, _dumps(document), self.tmp)
+        return Entry(path, document)
+
+    def update(self, entry: Entry, **changes: Any) -> None:
+        """Change an entry's sidecar (its upload URL, attempts, last error), atomically."""
+        entry.meta.update(changes)
+        atomic_write(entry.sidecar, _dumps(entry.meta), self.tmp)
+
+    def remove(self, entry: Entry) -> None:
+        """Remove an acknowledged entry: its file first, then its sidecar."""
+        with contextlib.suppress(FileNotFoundError):
+            entry.path.unlink()
+        with contextlib.suppress(FileNotFoundError):
+            entry.sidecar.unlink()
+        fsync_dir(self.root)
+
+    def reject(self, entry: Entry, reason: str) -> None:
+        """Move a refused entry to ``rejected/`` with the reason; it is not sent again."""
+        self.rejected_dir.mkdir(exist_ok=True)
+        meta = {
+            **entry.meta,
+            "rejected": reason,
+            "rejected_at": datetime.datetime.now(datetime.UTC).isoformat(),
+        }
+        atomic_write(self.rejected_dir / entry.sidecar.name, _dumps(meta), self.tmp)
+        with contextlib.suppress(FileNotFoundError):
+            os.replace(entry.path, self.rejected_dir / entry.path.name)
+        fsync_dir(self.rejected_dir)
+        with contextlib.suppress(FileNotFoundError):
+            entry.sidecar.unlink()
+        fsync_dir(self.root)
+
+    # -- reading --------------------------------------------------------------------
+
+    def entries(self) -> list[Entry]:
+        """Return the entries that wait, oldest capture first."""
+        found = []
+        for path in self.root.iterdir():
+            match = _NAME.match(path.name)
+            if match is None or path.name.endswith(SIDECAR) or not path.is_file():
+                continue
+            meta = self._read_sidecar(self.root / f"{match['sha']}{SIDECAR}")
+            if meta is not None:
+                found.append(Entry(path, meta))
+        return sorted(found, key=lambda e: (str(e.meta.get("captured_at", "")), e.path.name))
+
+    def rejected(self) -> list[Entry]:
+        """Return the entries the server refused."""
+        if not self.rejected_dir.is_dir():
+            return []
+        found = []
+        for sidecar in sorted(self.rejected_dir.glob(f"*{SIDECAR}")):
+            meta = self._read_sidecar(sidecar)
+            if meta is not None:
+                found.append(Entry(self.rejected_dir / str(meta.get("file", "")), meta))
+        return found
+
+    def __iter__(self) -> Iterator[Entry]:
+        return iter(self.entries())
+
+    def __len__(self) -> int:
+        return len(self.entries())
+
+    # -- the session's state ----------------------------------------------------------
+
+    def state(self) -> dict[str, Any]:
+        """``state.json``: the last sync and the last errors ({} before the first)."""
+        try:
+            document = json.loads((self.root / "state.json").read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            return {}
+        return document if isinstance(document, dict) else {}
+
+    def save_state(self, state: dict[str, Any]) -> None:
+        """Write ``state.json`` atomically."""
+        atomic_write(self.root / "state.json", _dumps(state), self.tmp)
+
+    # -- repair -------------------------------------------------------------------------
+
+    def recover(self) -> list[str]:
+        """Repair what a power cut left (see the module); return what was done."""
+        done = []
+        for leftover in self.tmp.iterdir():
+            with contextlib.suppress(OSError):
+                leftover.unlink()
+        for path in sorted(self.root.iterdir()):
+            if path.name.endswith(SIDECAR):
+                sha = path.name[: -len(SIDECAR)]
+                if self._data_of(sha) is None:
+                    path.unlink()
+                    done.append(f"removed the sidecar of {sha[:12]}, its file acknowledged")
+                continue
+            match = _NAME.match(path.name)
+            if match is None or not path.is_file():
+                continue
+            sidecar = self.root / f"{match['sha']}{SIDECAR}"
+            if sidecar.exists() and self._read_sidecar(sidecar) is not None:
+                continue
+            data = path.read_bytes()
+            if hashlib.sha256(data).hexdigest() != match["sha"]:
+                # Never renamed unflushed, so this is the disk's own damage: kept aside.
+                self.rejected_dir.mkdir(exist_ok=True)
+                os.replace(path, self.rejected_dir / path.name)
+                done.append(f"{path.name} does not hash to its name: moved to rejected/")
+                continue
+            at = datetime.datetime.fromtimestamp(path.stat().st_mtime, datetime.UTC)
+            kind = "log" if match["ext"] == ".json" else "image"
+            meta = {
+                "kind": kind,
+                "sha256": match["sha"],
+                "size": len(data),
+                "file": path.name,
+                "captured_at": at.isoformat(),
+                "clock_synced": None,
+                "filename": path.name,
+                "recovered": "sidecar lost at a power cut: "
+                "captured_at is the file's modification time",
+            }
+            atomic_write(sidecar, _dumps(meta), self.tmp)
+            done.append(f"wrote the lost sidecar of {path.name}")
+        return done
+
+    def _data_of(self, sha: str) -> Path | None:
+        for path in self.root.glob(f"{sha}.*"):
+            if not path.name.endswith(SIDECAR) and _NAME.match(path.name):
+                return path
+        return None
+
+    def _read_sidecar(self, sidecar: Path) -> dict[str, Any] | None:
+        try:
+            document = json.loads(sidecar.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            return None
+        return document if isinstance(document, dict) and "kind" in document else None
+
+
+def _dumps(document: dict[str, Any]) -> bytes:
+    return (json.dumps(document, indent=1, sort_keys=True) + "\n").encode()

@@ -1,0 +1,365 @@
+"""``rtcorr station`` against a real server: an outage, power cuts, a flaky link.
+
+The server is `start_monitor`'s (uvicorn in a thread, SQLite); the station's sessions run
+in this process, or in a subprocess killed with ``kill -9`` for the power cuts.
+"""
+
+from __future__ import annotations
+
+import datetime
+import hashlib
+import io
+import json
+import random
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+pytest.importorskip("sqlalchemy", reason="the monitoring server needs the 'server' extra")
+
+from sqlalchemy import func, select  # noqa: E402
+
+from rtcorr.app.monitor.server.schema import images, logs  # noqa: E402
+from rtcorr.app.monitor.station import session  # noqa: E402
+from rtcorr.app.monitor.station.config import load_config  # noqa: E402
+from rtcorr.app.monitor.station.outbox import SIDECAR, Outbox  # noqa: E402
+
+
+def free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port: int = probe.getsockname()[1]
+        return port
+
+
+def png(pixels: np.ndarray) -> bytes:
+    from PIL import Image
+
+    buffer = io.BytesIO()
+    Image.fromarray(pixels).save(buffer, format="PNG", compress_level=0)
+    return buffer.getvalue()
+
+
+def noise(seed: int, shape: tuple[int, int] = (480, 640)) -> bytes:
+    return png(np.random.default_rng(seed).integers(0, 256, shape, dtype=np.uint8))
+
+
+def write_config(
+    folder: Path, url: str, token: str, *, source: str | None = "synthetic:?frames=2&size=640x480",
+    shots: int = 2, extra: str = "", server: str = "attempts = 2\nbackoff_s = 0.05\n",
+) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    camera = f'[camera]\nsource = "{source}"\nshots = {shots}\n' if source else ""
+    text = (
+        f'[station]\nname = "massif-1"\noutbox = "outbox"\n'
+        f'[server]\nurl = "{url}"\ntoken = "{token}"\n{server}'
+        f"{camera}{extra}"
+    )
+    path = folder / "station.toml"
+    path.write_text(text)
+    return path
+
+
+def stored(monitor: Any, table: Any = images) -> list[str]:
+    with monitor.context.db.begin() as connection:
+        return [row[0] for row in connection.execute(select(table.c.sha256))]
+
+
+def count(monitor: Any, table: Any = images) -> int:
+    with monitor.context.db.begin() as connection:
+        return int(connection.execute(select(func.count()).select_from(table)).scalar_one())
+
+
+def outbox_sound(root: Path) -> list[str]:
+    """The hashes waiting; every data file hashes to its name, every sidecar reads."""
+    waiting = []
+    for path in root.iterdir():
+        if path.is_dir() or path.name in ("state.json", ".lock"):
+            continue
+        if path.name.endswith(SIDECAR):
+            json.loads(path.read_text())
+            continue
+        assert hashlib.sha256(path.read_bytes()).hexdigest() == path.name[:64], path
+        waiting.append(path.name[:64])
+    return waiting
+
+
+def test_outage_then_one_sync_delivers_everything(tmp_path: Path, monitor: Any) -> None:
+    dead = f"http://127.0.0.1:{free_port()}"
+    config = write_config(tmp_path, dead, monitor.station_token)
+    out = io.StringIO()
+    # The synthetic source yields the same two frames each time: shots from several
+    # sessions are the same bytes, one file each; the logs differ.
+    for _ in range(3):
+        assert session.run(config, out) == session.EXIT_WAITING
+    outbox = Outbox(tmp_path / "outbox")
+    waiting = outbox.entries()
+    assert sum(e.kind == "image" for e in waiting) == 2
+    assert sum(e.kind == "log" for e in waiting) == 3
+    first = json.loads(next(e for e in waiting if e.kind == "log").path.read_text())
+    assert first["errors"] == [] or all(isinstance(x, str) for x in first["errors"])
+    last = json.loads(waiting[-1].path.read_text())
+    assert any("waits" in error for error in last["errors"]), last  # the outage, reported
+    status = io.StringIO()
+    assert session.status(config, status) == 0
+    assert "waiting: 5 files (2 images, 3 logs)" in status.getvalue()
+    assert "last error:" in status.getvalue() and "none" not in status.getvalue().split(
+        "last error:")[1]
+
+    write_config(tmp_path, monitor.url, monitor.station_token)
+    assert session.sync(config, out) == session.EXIT_OK, out.getvalue()
+    assert outbox.entries() == []
+    assert sorted(stored(monitor)) == sorted(e.sha256 for e in waiting if e.kind == "image")
+    assert count(monitor) == 2 and count(monitor, logs) == 3
+    assert session.sync(config, out) == session.EXIT_OK  # nothing waits: nothing sent
+    status = io.StringIO()
+    session.status(config, status)
+    assert "waiting: 0 files" in status.getvalue()
+    assert "complete" in status.getvalue()
+
+
+def test_power_cuts_lose_nothing_and_duplicate_nothing(tmp_path: Path, monitor: Any) -> None:
+    config = write_config(
+        tmp_path, monitor.url, monitor.station_token, source=None,
+        server="attempts = 3\nbackoff_s = 0.05\nchunk_kb = 16\n",
+    )
+    pictures = tmp_path / "pictures"
+    pictures.mkdir()
+    code = (
+        "import sys; from rtcorr.app.monitor.station.session import sync; "
+        "sys.exit(sync(sys.argv[1], sys.stdout))"
+    )
+    chance = random.Random(20260301)
+    expected: set[str] = set()
+    killed = 0
+    for round_ in range(10):
+        # New images each round, so that every kill finds work to cut.
+        files = []
+        for k in range(4):
+            files.append(pictures / f"{round_}_{k}.png")
+            files[-1].write_bytes(noise(100 + 4 * round_ + k))
+        assert session.push(config, files, io.StringIO(), "2026-03-01T12:00:00") == 0
+        expected |= {hashlib.sha256(f.read_bytes()).hexdigest() for f in files}
+        process = subprocess.Popen(
+            [sys.executable, "-c", code, str(config)],
+            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+        )
+        time.sleep(chance.uniform(0.2, 0.9))
+        if process.poll() is None:
+            process.kill()
+            killed += 1
+        _, err = process.communicate(timeout=30)
+        assert process.returncode in (-9, 0, 3), err.decode()
+        waiting = set(outbox_sound(tmp_path / "outbox"))
+        on_server = set(stored(monitor))
+        assert waiting | on_server == expected  # nothing lost
+    print(f"{killed} kills")
+    assert killed >= 4, "the kills came too late to cut anything"
+    out = io.StringIO()
+    assert session.sync(config, out) == 0, out.getvalue()
+    assert set(stored(monitor)) == expected
+    assert count(monitor) == len(expected)  # none twice
+    assert outbox_sound(tmp_path / "outbox") == []
+
+
+class CuttingProxy:
+    """A TCP proxy to the server that cuts every connection after `limit` bytes sent."""
+
+    def __init__(self, upstream: int, limit: int) -> None:
+        self.upstream = upstream
+        self.limit = limit
+        self.forwarded = 0
+        self.connections = 0
+        self.lock = threading.Lock()
+        self.listener = socket.create_server(("127.0.0.1", 0))
+        self.port = self.listener.getsockname()[1]
+        self.running = True
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self) -> None:
+        while self.running:
+            try:
+                client, _ = self.listener.accept()
+            except OSError:
+                return
+            with self.lock:
+                self.connections += 1
+            server = socket.create_connection(("127.0.0.1", self.upstream))
+            threading.Thread(target=self._up, args=(client, server), daemon=True).start()
+            threading.Thread(target=self._down, args=(server, client), daemon=True).start()
+
+    def _up(self, client: socket.socket, server: socket.socket) -> None:
+        sent = 0
+        try:
+            while True:
+                data = client.recv(16384)
+                if not data:
+                    break
+                data = data[: self.limit - sent]
+                server.sendall(data)
+                sent += len(data)
+                with self.lock:
+                    self.forwarded += len(data)
+                if sent >= self.limit:
+                    break
+        except OSError:
+            pass
+        for end in (client, server):
+            try:
+                end.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+            end.close()
+
+    def _down(self, server: socket.socket, client: socket.socket) -> None:
+        try:
+            while data := server.recv(16384):
+                client.sendall(data)
+        except OSError:
+            pass
+
+    def close(self) -> None:
+        self.running = False
+        self.listener.close()
+
+
+def test_flaky_link_resumes_without_resending(tmp_path: Path, monitor: Any) -> None:
+    port = int(monitor.url.rsplit(":", 1)[1])
+    proxy = CuttingProxy(port, 200_000)
+    try:
+        config = write_config(
+            tmp_path, f"http://127.0.0.1:{proxy.port}", monitor.station_token, source=None,
+            server="attempts = 4\nbackoff_s = 0.05\n",
+        )
+        bodies = [noise(7 + k, (1024, 1024)) for k in range(2)]
+        files = []
+        for k, body in enumerate(bodies):
+            files.append(tmp_path / f"big{k}.png")
+            files[-1].write_bytes(body)
+        assert session.push(config, files, io.StringIO()) == 0
+        out = io.StringIO()
+        assert session.sync(config, out) == 0, out.getvalue()
+    finally:
+        proxy.close()
+    payload = sum(len(b) for b in bodies)
+    assert set(stored(monitor)) == {hashlib.sha256(b).hexdigest() for b in bodies}
+    assert proxy.connections > 2 * payload // 200_000 // 2  # it was cut, and resumed
+    assert proxy.forwarded < 1.5 * payload, (proxy.forwarded, payload)
+    for body in bodies:  # intact: the server's copy is the station's file
+        sha = hashlib.sha256(body).hexdigest()
+        kept = monitor.context.store.path(sha, ".png")
+        assert hashlib.sha256(kept.read_bytes()).hexdigest() == sha
+    print(f"forwarded {proxy.forwarded} of {payload}, {proxy.connections} connections")
+
+
+def test_push_status_config_and_health(tmp_path: Path, monitor: Any) -> None:
+    config = write_config(tmp_path, monitor.url, monitor.station_token, source=None)
+    picture = tmp_path / "old.png"
+    picture.write_bytes(noise(3))
+    out = io.StringIO()
+    assert session.push(config, [picture], out, "2025-12-24T08:30:00+01:00") == 0
+    entry = Outbox(tmp_path / "outbox").entries()[0]
+    assert entry.meta["captured_at"] == "2025-12-24T08:30:00+01:00"
+    assert entry.meta["captured_at_from"] == "--captured-at"
+    assert entry.meta["clock_synced"] in (True, False, None)
+    assert set(entry.meta) >= {"boot_id", "monotonic_s", "sha256", "size", "filename"}
+    # The same bytes pushed again are the same file.
+    assert session.push(config, [picture], out) == 0
+    assert len(Outbox(tmp_path / "outbox").entries()) == 1
+    assert session.push(config, [picture], out, "yesterday") == 2
+    assert session.push(config, [tmp_path / "station.toml"], out) == 2
+
+    status = io.StringIO()
+    assert session.status(config, status) == 0
+    text = status.getvalue()
+    assert "waiting: 1 files (1 images, 0 logs)" in text
+    assert "oldest captured 2025-12-24T08:30:00+01:00" in text
+    assert "last sync: never" in text and "last error: none" in text
+
+    assert session.sync(config, out) == 0
+    with monitor.context.db.begin() as connection:
+        at = connection.execute(select(images.c.captured_at)).scalar_one()
+    assert at == datetime.datetime(2025, 12, 24, 7, 30)
+
+    # A session with a battery that is not there: said so, not made up.
+    config = write_config(tmp_path, monitor.url, monitor.station_token, shots=1)
+    out = io.StringIO()
+    assert session.run(config, out) == 0, out.getvalue()
+    with monitor.context.db.begin() as connection:
+        document = connection.execute(select(logs.c.document)).scalar_one()
+    assert document["battery_v"] is None and "battery_v" in document["not_available"]
+    assert isinstance(document["free_disk_mb"], float) and document["free_disk_mb"] > 0
+    assert document["clock_synced"] in (True, False, None)
+    assert isinstance(document["errors"], list)
+    if document["cpu_temperature_c"] is None:
+        assert "cpu_temperature_c" in document["not_available"]
+
+    battery = tmp_path / "voltage_now"
+    battery.write_text("12600000\n")
+    config = write_config(
+        tmp_path, monitor.url, monitor.station_token, shots=1,
+        extra=f'[health]\nbattery_voltage = "file:{battery}"\nbattery_scale = 1e-6\n',
+    )
+    assert session.run(config, out) == 0
+    with monitor.context.db.begin() as connection:
+        volts = [row[0]["battery_v"] for row in connection.execute(select(logs.c.document))]
+    assert 12.6 in volts
+
+
+@pytest.mark.parametrize(
+    ("text", "reason"),
+    [
+        ("", "the table [station] is missing"),
+        ('[station]\nname = "a"\noutbox = "o"\n[server]\nurl = "ftp://x"\ntoken = "t"\n',
+         "is not an http:// or https:// URL"),
+        ('[station]\nname = "a"\noutbox = "o"\n[server]\nurl = "http://localhost"\n',
+         "needs token or token_file"),
+        ('[station]\nname = "a"\noutbox = "o"\n[server]\nurl = "http://localhost"\n'
+         'token = "t"\n[camera]\nsource = "synthetic:"\nshots = 0\n', "shots = 0 must be"),
+        ('[station]\nname = "a"\noutbox = "o"\nbogus = 1\n[server]\nurl = "http://localhost"\n'
+         'token = "t"\n', "unknown key [station] bogus"),
+        ('[station]\nname = "a"\noutbox = "o"\n[server]\nurl = "http://localhost"\n'
+         'token = "t"\n[health]\nbattery_voltage = "/sys/x"\n', 'write "file:PATH"'),
+        ("[station\n", "is not TOML"),
+    ],
+)
+def test_bad_config_exits_2_with_the_reason(tmp_path: Path, text: str, reason: str) -> None:
+    path = tmp_path / "station.toml"
+    path.write_text(text)
+    for command in (session.run, session.sync, session.status):
+        out = io.StringIO()
+        assert command(path, out) == 2
+        assert reason in out.getvalue(), out.getvalue()
+    out = io.StringIO()
+    assert session.run(tmp_path / "missing.toml", out) == 2 and "no such file" in out.getvalue()
+
+
+def test_run_without_a_source_and_an_unknown_source(tmp_path: Path) -> None:
+    config = write_config(tmp_path, "http://127.0.0.1:9", "t", source=None)
+    out = io.StringIO()
+    assert session.run(config, out) == 2 and "[camera] source is missing" in out.getvalue()
+    config = write_config(tmp_path, "http://127.0.0.1:9", "t", source="nothing:at-all")
+    out = io.StringIO()
+    assert session.run(config, out) == 2 and "[camera] source" in out.getvalue()
+    assert load_config(config).shots == 2
+
+
+def test_outbox_repairs_what_a_power_cut_left(tmp_path: Path) -> None:
+    outbox = Outbox.open(tmp_path / "outbox")
+    kept = outbox.put(b"x" * 100, "image", ".png", {"captured_at": "2026-01-01T00:00:00+00:00"})
+    done = outbox.put(b"y" * 100, "image", ".png", {"captured_at": "2026-01-01T00:00:00+00:00"})
+    kept.sidecar.unlink()  # cut between the data's rename and the sidecar's
+    done.path.unlink()  # cut between the removal of an acknowledged file and its sidecar
+    (outbox.tmp / ".half.tmp").write_bytes(b"half")
+    again = Outbox.open(tmp_path / "outbox")
+    entries = again.entries()
+    assert [e.sha256 for e in entries] == [kept.sha256]
+    assert "recovered" in entries[0].meta and entries[0].meta["clock_synced"] is None
+    assert not done.sidecar.exists() and not list(again.tmp.iterdir())
