@@ -24,12 +24,14 @@ import pytest
 
 pytest.importorskip("sqlalchemy", reason="the monitoring server needs the 'server' extra")
 
-from sqlalchemy import func, select  # noqa: E402
+import contextlib
 
-from rtcorr.app.monitor.server.schema import images, logs  # noqa: E402
-from rtcorr.app.monitor.station import session  # noqa: E402
-from rtcorr.app.monitor.station.config import load_config  # noqa: E402
-from rtcorr.app.monitor.station.outbox import SIDECAR, Outbox  # noqa: E402
+from sqlalchemy import func, select
+
+from rtcorr.app.monitor.server.schema import images, logs
+from rtcorr.app.monitor.station import session
+from rtcorr.app.monitor.station.config import load_config
+from rtcorr.app.monitor.station.outbox import SIDECAR, Outbox
 
 
 def free_port() -> int:
@@ -52,8 +54,14 @@ def noise(seed: int, shape: tuple[int, int] = (480, 640)) -> bytes:
 
 
 def write_config(
-    folder: Path, url: str, token: str, *, source: str | None = "synthetic:?frames=2&size=640x480",
-    shots: int = 2, extra: str = "", server: str = "attempts = 2\nbackoff_s = 0.05\n",
+    folder: Path,
+    url: str,
+    token: str,
+    *,
+    source: str | None = "synthetic:?frames=2&size=640x480",
+    shots: int = 2,
+    extra: str = "",
+    server: str = "attempts = 2\nbackoff_s = 0.05\n",
 ) -> Path:
     folder.mkdir(parents=True, exist_ok=True)
     camera = f'[camera]\nsource = "{source}"\nshots = {shots}\n' if source else ""
@@ -110,14 +118,15 @@ def test_outage_then_one_sync_delivers_everything(tmp_path: Path, monitor: Any) 
     status = io.StringIO()
     assert session.status(config, status) == 0
     assert "waiting: 5 files (2 images, 3 logs)" in status.getvalue()
-    assert "last error:" in status.getvalue() and "none" not in status.getvalue().split(
-        "last error:")[1]
+    assert "last error:" in status.getvalue()
+    assert "none" not in status.getvalue().split("last error:")[1]
 
     write_config(tmp_path, monitor.url, monitor.station_token)
     assert session.sync(config, out) == session.EXIT_OK, out.getvalue()
     assert outbox.entries() == []
     assert sorted(stored(monitor)) == sorted(e.sha256 for e in waiting if e.kind == "image")
-    assert count(monitor) == 2 and count(monitor, logs) == 3
+    assert count(monitor) == 2
+    assert count(monitor, logs) == 3
     assert session.sync(config, out) == session.EXIT_OK  # nothing waits: nothing sent
     status = io.StringIO()
     session.status(config, status)
@@ -127,7 +136,10 @@ def test_outage_then_one_sync_delivers_everything(tmp_path: Path, monitor: Any) 
 
 def test_power_cuts_lose_nothing_and_duplicate_nothing(tmp_path: Path, monitor: Any) -> None:
     config = write_config(
-        tmp_path, monitor.url, monitor.station_token, source=None,
+        tmp_path,
+        monitor.url,
+        monitor.station_token,
+        source=None,
         server="attempts = 3\nbackoff_s = 0.05\nchunk_kb = 16\n",
     )
     pictures = tmp_path / "pictures"
@@ -149,7 +161,8 @@ def test_power_cuts_lose_nothing_and_duplicate_nothing(tmp_path: Path, monitor: 
         expected |= {hashlib.sha256(f.read_bytes()).hexdigest() for f in files}
         process = subprocess.Popen(
             [sys.executable, "-c", code, str(config)],
-            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
         )
         time.sleep(chance.uniform(0.2, 0.9))
         if process.poll() is None:
@@ -212,10 +225,8 @@ class CuttingProxy:
         except OSError:
             pass
         for end in (client, server):
-            try:
+            with contextlib.suppress(OSError):
                 end.shutdown(socket.SHUT_RDWR)
-            except OSError:
-                pass
             end.close()
 
     def _down(self, server: socket.socket, client: socket.socket) -> None:
@@ -235,7 +246,10 @@ def test_flaky_link_resumes_without_resending(tmp_path: Path, monitor: Any) -> N
     proxy = CuttingProxy(port, 200_000)
     try:
         config = write_config(
-            tmp_path, f"http://127.0.0.1:{proxy.port}", monitor.station_token, source=None,
+            tmp_path,
+            f"http://127.0.0.1:{proxy.port}",
+            monitor.station_token,
+            source=None,
             server="attempts = 4\nbackoff_s = 0.05\n",
         )
         bodies = [noise(7 + k, (1024, 1024)) for k in range(2)]
@@ -281,7 +295,8 @@ def test_push_status_config_and_health(tmp_path: Path, monitor: Any) -> None:
     text = status.getvalue()
     assert "waiting: 1 files (1 images, 0 logs)" in text
     assert "oldest captured 2025-12-24T08:30:00+01:00" in text
-    assert "last sync: never" in text and "last error: none" in text
+    assert "last sync: never" in text
+    assert "last error: none" in text
 
     assert session.sync(config, out) == 0
     with monitor.context.db.begin() as connection:
@@ -294,8 +309,10 @@ def test_push_status_config_and_health(tmp_path: Path, monitor: Any) -> None:
     assert session.run(config, out) == 0, out.getvalue()
     with monitor.context.db.begin() as connection:
         document = connection.execute(select(logs.c.document)).scalar_one()
-    assert document["battery_v"] is None and "battery_v" in document["not_available"]
-    assert isinstance(document["free_disk_mb"], float) and document["free_disk_mb"] > 0
+    assert document["battery_v"] is None
+    assert "battery_v" in document["not_available"]
+    assert isinstance(document["free_disk_mb"], float)
+    assert document["free_disk_mb"] > 0
     assert document["clock_synced"] in (True, False, None)
     assert isinstance(document["errors"], list)
     if document["cpu_temperature_c"] is None:
@@ -304,7 +321,10 @@ def test_push_status_config_and_health(tmp_path: Path, monitor: Any) -> None:
     battery = tmp_path / "voltage_now"
     battery.write_text("12600000\n")
     config = write_config(
-        tmp_path, monitor.url, monitor.station_token, shots=1,
+        tmp_path,
+        monitor.url,
+        monitor.station_token,
+        shots=1,
         extra=f'[health]\nbattery_voltage = "file:{battery}"\nbattery_scale = 1e-6\n',
     )
     assert session.run(config, out) == 0
@@ -317,16 +337,29 @@ def test_push_status_config_and_health(tmp_path: Path, monitor: Any) -> None:
     ("text", "reason"),
     [
         ("", "the table [station] is missing"),
-        ('[station]\nname = "a"\noutbox = "o"\n[server]\nurl = "ftp://x"\ntoken = "t"\n',
-         "is not an http:// or https:// URL"),
-        ('[station]\nname = "a"\noutbox = "o"\n[server]\nurl = "http://localhost"\n',
-         "needs token or token_file"),
-        ('[station]\nname = "a"\noutbox = "o"\n[server]\nurl = "http://localhost"\n'
-         'token = "t"\n[camera]\nsource = "synthetic:"\nshots = 0\n', "shots = 0 must be"),
-        ('[station]\nname = "a"\noutbox = "o"\nbogus = 1\n[server]\nurl = "http://localhost"\n'
-         'token = "t"\n', "unknown key [station] bogus"),
-        ('[station]\nname = "a"\noutbox = "o"\n[server]\nurl = "http://localhost"\n'
-         'token = "t"\n[health]\nbattery_voltage = "/sys/x"\n', 'write "file:PATH"'),
+        (
+            '[station]\nname = "a"\noutbox = "o"\n[server]\nurl = "ftp://x"\ntoken = "t"\n',
+            "is not an http:// or https:// URL",
+        ),
+        (
+            '[station]\nname = "a"\noutbox = "o"\n[server]\nurl = "http://localhost"\n',
+            "needs token or token_file",
+        ),
+        (
+            '[station]\nname = "a"\noutbox = "o"\n[server]\nurl = "http://localhost"\n'
+            'token = "t"\n[camera]\nsource = "synthetic:"\nshots = 0\n',
+            "shots = 0 must be",
+        ),
+        (
+            '[station]\nname = "a"\noutbox = "o"\nbogus = 1\n[server]\nurl = "http://localhost"\n'
+            'token = "t"\n',
+            "unknown key [station] bogus",
+        ),
+        (
+            '[station]\nname = "a"\noutbox = "o"\n[server]\nurl = "http://localhost"\n'
+            'token = "t"\n[health]\nbattery_voltage = "/sys/x"\n',
+            'write "file:PATH"',
+        ),
         ("[station\n", "is not TOML"),
     ],
 )
@@ -338,16 +371,19 @@ def test_bad_config_exits_2_with_the_reason(tmp_path: Path, text: str, reason: s
         assert command(path, out) == 2
         assert reason in out.getvalue(), out.getvalue()
     out = io.StringIO()
-    assert session.run(tmp_path / "missing.toml", out) == 2 and "no such file" in out.getvalue()
+    assert session.run(tmp_path / "missing.toml", out) == 2
+    assert "no such file" in out.getvalue()
 
 
 def test_run_without_a_source_and_an_unknown_source(tmp_path: Path) -> None:
     config = write_config(tmp_path, "http://127.0.0.1:9", "t", source=None)
     out = io.StringIO()
-    assert session.run(config, out) == 2 and "[camera] source is missing" in out.getvalue()
+    assert session.run(config, out) == 2
+    assert "[camera] source is missing" in out.getvalue()
     config = write_config(tmp_path, "http://127.0.0.1:9", "t", source="nothing:at-all")
     out = io.StringIO()
-    assert session.run(config, out) == 2 and "[camera] source" in out.getvalue()
+    assert session.run(config, out) == 2
+    assert "[camera] source" in out.getvalue()
     assert load_config(config).shots == 2
 
 
@@ -361,5 +397,7 @@ def test_outbox_repairs_what_a_power_cut_left(tmp_path: Path) -> None:
     again = Outbox.open(tmp_path / "outbox")
     entries = again.entries()
     assert [e.sha256 for e in entries] == [kept.sha256]
-    assert "recovered" in entries[0].meta and entries[0].meta["clock_synced"] is None
-    assert not done.sidecar.exists() and not list(again.tmp.iterdir())
+    assert "recovered" in entries[0].meta
+    assert entries[0].meta["clock_synced"] is None
+    assert not done.sidecar.exists()
+    assert not list(again.tmp.iterdir())
