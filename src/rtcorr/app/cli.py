@@ -896,6 +896,49 @@ if typer is not None:
         if out is not None:
             typer.echo(f"{rows} rows of site {site!r} written to {out}", err=True)
 
+    station = typer.Typer(
+        help="A monitoring station: capture, keep in the outbox, upload to rtcorr server "
+        "(docs/station.md). Exit codes: 0 all delivered, 3 some waits, 2 bad configuration.",
+        no_args_is_help=True,
+        add_completion=False,
+    )
+    app.add_typer(station, name="station")
+    _station_config = typer.Option(..., "--config", "-c", help="station.toml.")
+
+    @station.command("run")
+    def station_run(config: Path = _station_config) -> None:
+        """One session: capture the shots, write the health log, upload, exit."""
+        from rtcorr.app.monitor.station import session
+
+        raise typer.Exit(session.run(config, sys.stdout))
+
+    @station.command("sync")
+    def station_sync(config: Path = _station_config) -> None:
+        """Upload what waits in the outbox."""
+        from rtcorr.app.monitor.station import session
+
+        raise typer.Exit(session.sync(config, sys.stdout))
+
+    @station.command("push")
+    def station_push(
+        files: list[Path] = typer.Argument(..., help="Images to put in the outbox."),
+        config: Path = _station_config,
+        captured_at: str | None = typer.Option(
+            None, help="When they were captured, ISO 8601 (default: each file's time)."
+        ),
+    ) -> None:
+        """Put existing images in the outbox as if captured."""
+        from rtcorr.app.monitor.station import session
+
+        raise typer.Exit(session.push(config, files, sys.stdout, captured_at=captured_at))
+
+    @station.command("status")
+    def station_status(config: Path = _station_config) -> None:
+        """Show what waits in the outbox, the last sync, the last error."""
+        from rtcorr.app.monitor.station import session
+
+        raise typer.Exit(session.status(config, sys.stdout))
+
     @app.command()
     def version() -> None:
         """Print the version of rtcorr."""

@@ -8,11 +8,11 @@ import pytest
 
 pytest.importorskip("alembic", reason="the monitoring server needs the 'server' extra")
 
-from alembic.autogenerate import compare_metadata  # noqa: E402
-from alembic.migration import MigrationContext  # noqa: E402
+from alembic.autogenerate import compare_metadata
+from alembic.migration import MigrationContext
 
-from rtcorr.app.monitor.server.database import Database  # noqa: E402
-from rtcorr.app.monitor.server.schema import metadata  # noqa: E402
+from rtcorr.app.monitor.server.database import Database
+from rtcorr.app.monitor.server.schema import metadata
 
 
 @pytest.fixture(params=["sqlite", "postgresql"])

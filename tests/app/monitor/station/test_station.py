@@ -6,6 +6,7 @@ in this process, or in a subprocess killed with ``kill -9`` for the power cuts.
 
 from __future__ import annotations
 
+import contextlib
 import datetime
 import hashlib
 import io
@@ -24,7 +25,6 @@ import pytest
 
 pytest.importorskip("sqlalchemy", reason="the monitoring server needs the 'server' extra")
 
-import contextlib
 
 from sqlalchemy import func, select
 
