@@ -939,6 +939,26 @@ if typer is not None:
 
         raise typer.Exit(session.status(config, sys.stdout))
 
+    @station.command("daemon")
+    def station_daemon(config: Path = _station_config) -> None:
+        """Run the sessions of [schedule] in a loop until SIGTERM (systemd Type=notify)."""
+        from rtcorr.app.monitor.station import daemon
+
+        raise typer.Exit(daemon.daemon(config, sys.stdout))
+
+    @station.command("install-systemd")
+    def station_install_systemd(
+        config: Path = _station_config,
+        folder: Path = typer.Option(
+            Path("/etc/systemd/system"), help="Where the unit files are written."
+        ),
+        user: str | None = typer.Option(None, help="User= of the services (default: root)."),
+    ) -> None:
+        """Write the units of [schedule]: a timer and its service, or the daemon's service."""
+        from rtcorr.app.monitor.station import systemd
+
+        raise typer.Exit(systemd.install(config, folder, sys.stdout, user=user))
+
     @app.command()
     def version() -> None:
         """Print the version of rtcorr."""

@@ -11,7 +11,11 @@ import datetime
 import hashlib
 import io
 import json
+import os
 import random
+import re
+import select as io_select
+import signal
 import socket
 import subprocess
 import sys
@@ -134,52 +138,87 @@ def test_outage_then_one_sync_delivers_everything(tmp_path: Path, monitor: Any) 
     assert "complete" in status.getvalue()
 
 
+# A process that has imported the station once and forks a session per line read
+# ("run|sync CONFIG OUTPUT"): a fork starts in milliseconds where a new interpreter takes
+# most of a second, so 50 kill -9 fit in the test's time. The fork is the session's
+# process: it is what is killed, mid-capture or mid-upload; its lines go to OUTPUT line by
+# line (a kill loses none printed). The zygote answers "pid N", then "exit N STATUS".
+ZYGOTE = """
+import os, sys
+import PIL.Image, httpx
+from rtcorr.app.monitor.station import session
+from rtcorr.io.sources import synthetic
+for line in sys.stdin:
+    verb, config, output = line.split()
+    pid = os.fork()
+    if pid == 0:
+        with open(output, "w", buffering=1) as out:
+            code = getattr(session, verb)(config, out)
+        os._exit(code)
+    print("pid", pid, flush=True)
+    _, status = os.waitpid(pid, 0)
+    print("exit", pid, os.waitstatus_to_exitcode(status), flush=True)
+"""
+
+
 def test_power_cuts_lose_nothing_and_duplicate_nothing(tmp_path: Path, monitor: Any) -> None:
-    config = write_config(
-        tmp_path,
-        monitor.url,
-        monitor.station_token,
-        source=None,
-        server="attempts = 3\nbackoff_s = 0.05\nchunk_kb = 16\n",
-    )
-    pictures = tmp_path / "pictures"
-    pictures.mkdir()
-    code = (
-        "import sys; from rtcorr.app.monitor.station.session import sync; "
-        "sys.exit(sync(sys.argv[1], sys.stdout))"
-    )
+    """50 kill -9 in a row, at random moments of `run` (capture, log, upload) and `sync`."""
     chance = random.Random(20260301)
-    expected: set[str] = set()
-    killed = 0
-    for round_ in range(10):
-        # New images each round, so that every kill finds work to cut.
-        files = []
-        for k in range(4):
-            files.append(pictures / f"{round_}_{k}.png")
-            files[-1].write_bytes(noise(100 + 4 * round_ + k))
-        assert session.push(config, files, io.StringIO(), "2026-03-01T12:00:00") == 0
-        expected |= {hashlib.sha256(f.read_bytes()).hexdigest() for f in files}
-        process = subprocess.Popen(
-            [sys.executable, "-c", code, str(config)],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
-        )
-        time.sleep(chance.uniform(0.2, 0.9))
-        if process.poll() is None:
-            process.kill()
-            killed += 1
-        _, err = process.communicate(timeout=30)
-        assert process.returncode in (-9, 0, 3), err.decode()
-        waiting = set(outbox_sound(tmp_path / "outbox"))
-        on_server = set(stored(monitor))
-        assert waiting | on_server == expected  # nothing lost
-    print(f"{killed} kills")
-    assert killed >= 4, "the kills came too late to cut anything"
+    zygote = subprocess.Popen(
+        [sys.executable, "-c", ZYGOTE],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+        bufsize=1,
+    )
+    assert zygote.stdin is not None
+    assert zygote.stdout is not None
+    captured: set[str] = set()  # every image a session printed or left in the outbox
+    outbox = tmp_path / "outbox"
+    kills = 0
+    started = time.monotonic()
+    try:
+        for round_ in range(200):
+            if kills == 50:
+                break
+            # A new seed each session: every session's frames are new images.
+            config = write_config(
+                tmp_path,
+                monitor.url,
+                monitor.station_token,
+                source=f"synthetic:?frames=2&size=640x480&seed={round_}",
+                server="attempts = 3\nbackoff_s = 0.05\nchunk_kb = 8\n",
+            )
+            verb = "run" if round_ % 2 == 0 else "sync"
+            output = tmp_path / f"session{round_}.txt"
+            zygote.stdin.write(f"{verb} {config} {output}\n")
+            pid = int(zygote.stdout.readline().split()[1])
+            ready, _, _ = io_select.select([zygote.stdout], [], [], chance.uniform(0.0, 0.4))
+            if not ready:
+                with contextlib.suppress(ProcessLookupError):  # it ended just now
+                    os.kill(pid, signal.SIGKILL)
+            _, _, code = zygote.stdout.readline().split()
+            kills += code == "-9"
+            assert code in ("-9", "0", "3"), output.read_text()
+            captured |= set(re.findall(r"captured ([0-9a-f]{64})\.png", output.read_text()))
+            waiting = outbox_sound(outbox)  # whole files, sidecars that read
+            captured |= {sha for sha in waiting if (outbox / f"{sha}.png").exists()}
+            assert captured <= set(waiting) | set(stored(monitor))  # nothing lost
+    finally:
+        zygote.stdin.close()
+        zygote.wait(timeout=30)
+        zygote.stdout.close()
+    print(
+        f"{kills} kills in {round_} sessions, {len(captured)} images, "
+        f"{time.monotonic() - started:.1f} s"
+    )
+    assert kills == 50, "the kills came too late to cut anything"
     out = io.StringIO()
     assert session.sync(config, out) == 0, out.getvalue()
-    assert set(stored(monitor)) == expected
-    assert count(monitor) == len(expected)  # none twice
-    assert outbox_sound(tmp_path / "outbox") == []
+    assert outbox_sound(outbox) == []
+    assert set(stored(monitor)) == captured  # every image captured, on the server
+    assert count(monitor) == len(captured)  # and once
+    assert len(captured) >= 10  # runs captured before their kill (22 here)
 
 
 class CuttingProxy:

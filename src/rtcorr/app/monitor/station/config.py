@@ -5,6 +5,8 @@
     [station]
     name = "massif-1"
     outbox = "/var/lib/rtcorr/outbox"   # relative: to the folder of station.toml
+    max_outbox_mb = 2000                 # optional: the outbox's size limit, MB
+    keep_days = 30                       # optional: images this recent are never dropped
     [server]
     url = "https://monitor.example.org"
     token = "..."                        # or token_file = "..." (relative as outbox)
@@ -20,6 +22,16 @@
     [health]
     battery_voltage = "file:/sys/..."    # or "command:...", or absent: "not available"
     battery_scale = 1.0                  # optional: volts per unit read (1e-6 for µV)
+    [schedule]                           # optional: for `rtcorr station daemon` and
+    every = "1h"                         # `install-systemd`; "30min", "15m", "2h", "1d",
+                                         # "90s" or a number of seconds (1 or more)
+    # times = ["06:00", "18:00"]         # or times of day, local time: one or the other
+
+``[schedule] times`` are local wall-clock times, in the system's time zone (``TZ`` or
+``/etc/localtime``), as a field engineer reads them on the station and as systemd's
+``OnCalendar=`` reads them; ``every`` is a duration, measured on the monotonic clock by
+the daemon (`rtcorr.app.monitor.station.daemon`), so that a clock set backwards or forwards
+neither repeats nor skips sessions.
 
 Every mistake is a `StationConfigError` (an `~rtcorr.core.errors.InvalidInputError`) that
 names the file, the key and what to write instead; an unknown key is a mistake too (a
@@ -28,6 +40,8 @@ typo must not silently fall back to a default).
 
 from __future__ import annotations
 
+import datetime
+import re
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,10 +49,10 @@ from typing import Any
 
 from rtcorr.core.errors import InvalidInputError
 
-__all__ = ["StationConfig", "StationConfigError", "load_config"]
+__all__ = ["StationConfig", "StationConfigError", "load_config", "parse_every"]
 
 _TABLES: dict[str, tuple[str, ...]] = {
-    "station": ("name", "outbox"),
+    "station": ("name", "outbox", "max_outbox_mb", "keep_days"),
     "server": (
         "url",
         "token",
@@ -51,7 +65,28 @@ _TABLES: dict[str, tuple[str, ...]] = {
     ),
     "camera": ("source", "shots"),
     "health": ("battery_voltage", "battery_scale"),
+    "schedule": ("every", "times"),
 }
+
+#: Units of ``[schedule] every``, in seconds (the longest names first: "min" before "m").
+_UNITS: dict[str, float] = {
+    "seconds": 1.0,
+    "second": 1.0,
+    "sec": 1.0,
+    "s": 1.0,
+    "minutes": 60.0,
+    "minute": 60.0,
+    "min": 60.0,
+    "m": 60.0,
+    "hours": 3600.0,
+    "hour": 3600.0,
+    "h": 3600.0,
+    "days": 86400.0,
+    "day": 86400.0,
+    "d": 86400.0,
+}
+_EVERY = re.compile(r"^\s*(?P<number>\d+(?:\.\d*)?|\.\d+)\s*(?P<unit>[a-z]+)\s*$")
+_TIME = re.compile(r"^(?P<hour>\d{1,2}):(?P<minute>\d{2})$")
 
 
 class StationConfigError(InvalidInputError):
@@ -88,6 +123,14 @@ class StationConfig:
         Failures in a row without progress before a session stops trying.
     chunk_bytes : int
         Bytes of one PATCH.
+    max_outbox_mb, keep_days : float or None
+        ``[station]``'s size limit of the outbox's images, and the days of the newest
+        images that a full outbox never drops (`~rtcorr.app.monitor.station.outbox.Outbox.
+        enforce`); None when absent.
+    every_s : float or None
+        ``[schedule] every``, in seconds; None when absent.
+    times : tuple of datetime.time
+        ``[schedule] times``, sorted, local time (the system's zone); empty when absent.
     """
 
     path: Path
@@ -104,6 +147,15 @@ class StationConfig:
     backoff_s: float = 1.0
     chunk_bytes: int = 1 << 20
     session_s: float = 900.0
+    max_outbox_mb: float | None = None
+    keep_days: float | None = None
+    every_s: float | None = None
+    times: tuple[datetime.time, ...] = ()
+
+    @property
+    def scheduled(self) -> bool:
+        """Whether ``[schedule]`` is there (``every`` or ``times``)."""
+        return self.every_s is not None or bool(self.times)
 
 
 def _fail(path: Path, message: str) -> StationConfigError:
@@ -145,6 +197,83 @@ def _positive(path: Path, name: str, key: str, value: float) -> float:
     if not value > 0:
         raise _fail(path, f"[{name}] {key} = {value!r} must be positive")
     return value
+
+
+def parse_every(text: str | int | float) -> float:
+    """Seconds of a ``[schedule] every``: ``"1h"``, ``"30min"``, ``"15m"``, ``"1d"``, ``90``.
+
+    Parameters
+    ----------
+    text : str, int or float
+        A number and a unit (s, sec, m, min, h, d, and their long names), or a number of
+        seconds.
+
+    Returns
+    -------
+    float
+        The seconds, 1 or more.
+
+    Raises
+    ------
+    ValueError
+        Not a duration, or less than a second; the message says what to write.
+    """
+    if isinstance(text, bool):
+        raise ValueError(f"{text!r} is not a duration")
+    if isinstance(text, int | float):
+        seconds = float(text)
+    else:
+        match = _EVERY.match(text.lower())
+        if match is None or match["unit"] not in _UNITS:
+            raise ValueError(
+                f"{text!r} is not a duration: write a number and a unit, "
+                '"90s", "15min", "1h", "1d" (or a number of seconds)'
+            )
+        seconds = float(match["number"]) * _UNITS[match["unit"]]
+    # Under a second, a daemon would be a busy loop and systemd rounds it anyway.
+    if not 1.0 <= seconds < float("inf"):
+        raise ValueError(f"{text!r} must be 1 second or more")
+    return seconds
+
+
+def _schedule(
+    path: Path, table: dict[str, Any] | None
+) -> tuple[float | None, tuple[datetime.time, ...]]:
+    if table is None:
+        return None, ()
+    if ("every" in table) == ("times" in table):
+        raise _fail(
+            path,
+            '[schedule] needs every = "1h" or times = ["06:00", "18:00"], one of them',
+        )
+    if "every" in table:
+        every = _get(path, table, "schedule", "every", (str, int, float))
+        try:
+            return parse_every(every), ()
+        except ValueError as error:
+            raise _fail(path, f"[schedule] every = {error}") from None
+    given = _get(path, table, "schedule", "times", list)
+    if not given:
+        raise _fail(path, '[schedule] times = [] is empty: write times = ["06:00", "18:00"]')
+    times: set[datetime.time] = set()
+    for item in given:
+        match = _TIME.match(item) if isinstance(item, str) else None
+        if match is None or int(match["hour"]) > 23 or int(match["minute"]) > 59:
+            raise _fail(
+                path,
+                f'[schedule] times: {item!r} is not a time of day: write "HH:MM", '
+                'local time, e.g. "06:00" or "18:30"',
+            )
+        at = datetime.time(int(match["hour"]), int(match["minute"]))
+        if at in times:
+            raise _fail(path, f"[schedule] times: {item!r} is there twice")
+        times.add(at)
+    return None, tuple(sorted(times))
+
+
+def _optional_positive(path: Path, table: dict[str, Any], name: str, key: str) -> float | None:
+    value = _get(path, table, name, key, (int, float))
+    return None if value is None else float(_positive(path, name, key, value))
 
 
 def load_config(path: str | Path) -> StationConfig:
@@ -198,6 +327,9 @@ def load_config(path: str | Path) -> StationConfig:
     if not name or any(c in name for c in "/\\\0") or len(name) > 64:
         raise _fail(path, f"[station] name = {name!r}: 1 to 64 characters, no slash")
     outbox = base / Path(_get(path, station, "station", "outbox", str, required=True))
+    max_outbox_mb = _optional_positive(path, station, "station", "max_outbox_mb")
+    keep_days = _optional_positive(path, station, "station", "keep_days")
+    every_s, times = _schedule(path, document.get("schedule"))
 
     url = _get(path, server, "server", "url", str, required=True).strip().rstrip("/")
     if not url.startswith(("http://", "https://")) or len(url) < 10:
@@ -268,4 +400,8 @@ def load_config(path: str | Path) -> StationConfig:
         backoff_s=float(backoff_s),
         chunk_bytes=int(chunk_kb) * 1024,
         session_s=float(session_s),
+        max_outbox_mb=max_outbox_mb,
+        keep_days=keep_days,
+        every_s=every_s,
+        times=times,
     )

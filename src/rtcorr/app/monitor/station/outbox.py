@@ -23,6 +23,19 @@ server acknowledged its hash (`Outbox.remove`, data before sidecar).
 
 A clock gone backwards cannot overwrite anything: names are hashes, not times; the same
 bytes captured twice are one file.
+
+A full outbox (`Outbox.enforce`): when the images waiting exceed ``max_bytes``, images are
+dropped, never the station's first image (``first_image`` in ``state.json`` and in its
+sidecar, marked by `Outbox.put`), the newest image, those captured in the last
+``keep_days``, nor a log. The others are thinned evenly, oldest day first: every other
+image of each day (oldest first) in a round, rounds until one image a day is left, then
+every other day, until the images fit. So the history keeps its span at a coarser step.
+A drop is journalled before anything is removed: one write of ``state.json`` puts the
+files to drop in ``dropping`` and the lines that say why in ``dropped`` (for the next
+health log); then each data file is removed before its sidecar, and ``dropping`` is
+emptied. At `Outbox.open` a ``dropping`` left by a power cut is finished (the same files,
+the data before the sidecar), so a cut never brings a dropped file back, never leaves
+half of one, and ends where the uncut drop ends.
 """
 
 from __future__ import annotations
@@ -40,6 +53,8 @@ from pathlib import Path
 from typing import Any
 
 __all__ = ["SIDECAR", "Entry", "Outbox", "atomic_write", "fsync_dir"]
+
+_DAY_S = 86400.0
 
 #: The suffix of a sidecar.
 SIDECAR = ".meta.json"
@@ -168,6 +183,12 @@ class Outbox:
         -------
         Entry
             The entry; the one already there if these bytes wait already.
+
+        Notes
+        -----
+        The station's first image is marked (``first_image`` in its sidecar, its hash in
+        ``state.json``) so that `enforce` never drops it: the first image put, or, in an
+        outbox that had images before the mark existed, the oldest of them.
         """
         sha = hashlib.sha256(data).hexdigest()
         path = self.root / f"{sha}{ext.lower()}"
@@ -177,10 +198,44 @@ class Outbox:
             if existing is not None:
                 return Entry(path, existing)
         document = {**meta, "kind": kind, "sha256": sha, "size": len(data), "file": path.name}
+        first = False
+        if kind == "image" and self.first_image() is None:
+            waiting = [e for e in self.entries() if e.kind == "image"]
+            if waiting:
+                oldest = min(waiting, key=_captured_key)
+                self.update(oldest, first_image=True)
+                self._save_first(oldest.sha256)
+            else:
+                first = True
+                document["first_image"] = True
         if not path.exists():
             atomic_write(path, data, self.tmp)
         atomic_write(sidecar, _dumps(document), self.tmp)
+        if first:
+            # After the sidecar: a cut before this is repaired by `first_image`, which
+            # finds the mark in the sidecar.
+            self._save_first(sha)
         return Entry(path, document)
+
+    def first_image(self) -> str | None:
+        """Return the SHA-256 of the station's first image, None before one was put.
+
+        From ``state.json``; else from a sidecar's ``first_image`` mark (``state.json``
+        lost it at a power cut, or to another session's write), which is put back.
+        """
+        sha = self.state().get("first_image")
+        if isinstance(sha, str):
+            return sha
+        for entry in self.entries():
+            if entry.meta.get("first_image"):
+                self._save_first(entry.sha256)
+                return entry.sha256
+        return None
+
+    def _save_first(self, sha: str) -> None:
+        state = self.state()
+        state["first_image"] = sha
+        self.save_state(state)
 
     def update(self, entry: Entry, **changes: Any) -> None:
         """Change an entry's sidecar (its upload URL, attempts, last error), atomically."""
@@ -210,6 +265,90 @@ class Outbox:
         with contextlib.suppress(FileNotFoundError):
             entry.sidecar.unlink()
         fsync_dir(self.root)
+
+    # -- a full outbox -------------------------------------------------------------------
+
+    def enforce(
+        self,
+        max_bytes: int | None,
+        keep_days: float | None,
+        now: datetime.datetime,
+    ) -> list[str]:
+        """Drop images until those waiting fit in `max_bytes`; see the module's docstring.
+
+        Parameters
+        ----------
+        max_bytes : int or None
+            The bytes the images waiting may take (logs and sidecars, a few kB each, are
+            not counted, and never dropped); None: no limit, nothing dropped.
+        keep_days : float or None
+            Images captured less than this many days before `now` are kept whole; None:
+            no image is kept for its age (the first and the newest still are).
+        now : datetime.datetime
+            The present (aware; naive is UTC): `keep_days` counts back from it.
+
+        Returns
+        -------
+        list of str
+            One line per image dropped, with why; and a last line when the images kept
+            still exceed `max_bytes`. Empty when the images fit.
+
+        Notes
+        -----
+        An image whose upload is in progress can be dropped: the server's partial upload
+        is abandoned (the server expires it), which its line says. Another session must
+        not be syncing the outbox meanwhile (the session calls this holding the lock).
+        """
+        if max_bytes is None:
+            return []
+        images = sorted((e for e in self.entries() if e.kind == "image"), key=_captured_key)
+        total = sum(e.size for e in images)
+        if total <= max_bytes or not images:
+            return []
+        now = now if now.tzinfo is not None else now.replace(tzinfo=datetime.UTC)
+        cutoff = None if keep_days is None else now - datetime.timedelta(days=keep_days)
+        first = self.first_image()
+        newest = images[-1]
+        old = [
+            e
+            for e in images
+            if (at := _captured_at(e)) is not None and (cutoff is None or at < cutoff)
+        ]
+        kept = {e.sha256 for e in old if e.sha256 == first or e.meta.get("first_image")}
+        kept.add(newest.sha256)
+        planned: list[tuple[Entry, str]] = []
+        for entry, step in _thinning(old, kept):
+            if total <= max_bytes:
+                break
+            total -= entry.size
+            planned.append((entry, step))
+        lines = []
+        for entry, step in planned:
+            line = (
+                f"dropped {entry.path.name} (captured {entry.meta.get('captured_at')}, "
+                f"{entry.size} bytes): the images waiting exceed max_outbox_mb "
+                f"{max_bytes / 1e6:g}; {step}"
+            )
+            if entry.meta.get("upload_url"):
+                line += "; its upload in progress is abandoned (the server expires it)"
+            lines.append(line)
+        if planned:
+            # The journal, in one atomic write: from here a power cut finishes this very
+            # drop (`recover`), no more and no less.
+            state = self.state()
+            state["dropping"] = [entry.path.name for entry, _ in planned]
+            state["dropped"] = [*state.get("dropped", []), *lines]
+            self.save_state(state)
+            self._finish_drop()
+        if total > max_bytes:
+            kept = "the first image, the newest"
+            if keep_days is not None:
+                kept += f", those of the last keep_days {keep_days:g}"
+            lines.append(
+                f"the images waiting, {total / 1e6:.1f} MB, still exceed max_outbox_mb "
+                f"{max_bytes / 1e6:g}: what is left is kept ({kept})"
+            )
+        return lines
 
     # -- reading --------------------------------------------------------------------
 
@@ -264,6 +403,13 @@ class Outbox:
         for leftover in self.tmp.iterdir():
             with contextlib.suppress(OSError):
                 leftover.unlink()
+        finished = self._finish_drop()
+        if finished:
+            # Before the checks below, which would give its data file a new sidecar.
+            done.append(
+                f"finished the drop of {finished} images a power cut interrupted "
+                "(state.json's dropped says why)"
+            )
         for path in sorted(self.root.iterdir()):
             if path.name.endswith(SIDECAR):
                 sha = path.name[: -len(SIDECAR)]
@@ -301,6 +447,19 @@ class Outbox:
             done.append(f"wrote the lost sidecar of {path.name}")
         return done
 
+    def _finish_drop(self) -> int:
+        """Remove the files of ``state.json``'s ``dropping``, then empty it; return how many."""
+        state = self.state()
+        names = [str(n) for n in state.get("dropping", []) if _NAME.match(str(n))]
+        if not names:
+            return 0
+        for name in names:
+            path = self.root / name
+            self.remove(Entry(path, {}))
+        state["dropping"] = []
+        self.save_state(state)
+        return len(names)
+
     def _data_of(self, sha: str) -> Path | None:
         for path in self.root.glob(f"{sha}.*"):
             if not path.name.endswith(SIDECAR) and _NAME.match(path.name):
@@ -313,6 +472,53 @@ class Outbox:
         except (OSError, ValueError):
             return None
         return document if isinstance(document, dict) and "kind" in document else None
+
+
+def _captured_at(entry: Entry) -> datetime.datetime | None:
+    """Return an entry's ``captured_at`` (aware, naive read as UTC), None if unreadable."""
+    try:
+        at = datetime.datetime.fromisoformat(str(entry.meta.get("captured_at")))
+    except ValueError:
+        return None
+    return at if at.tzinfo is not None else at.replace(tzinfo=datetime.UTC)
+
+
+def _captured_key(entry: Entry) -> tuple[float, str]:
+    # Unreadable times sort last: taken for the newest, so never dropped for their age.
+    at = _captured_at(entry)
+    return (at.timestamp() if at is not None else float("inf"), entry.path.name)
+
+
+def _thinning(old: list[Entry], kept: set[str]) -> Iterator[tuple[Entry, str]]:
+    """Yield the images in the order `Outbox.enforce` drops them, each with its step.
+
+    Rounds over the days (UTC), oldest first: each drops every other image of each day
+    (the second, fourth...: a day keeps its first); once every day has one image left,
+    rounds over the days drop every other day's (the oldest kept), down to the last. The
+    images of `kept` (the first, the newest) count in the positions, so the step stays
+    even around them, but are never yielded.
+    """
+    days: dict[datetime.date, list[Entry]] = {}
+    for entry in old:  # oldest first
+        at = _captured_at(entry)
+        assert at is not None
+        days.setdefault(at.astimezone(datetime.UTC).date(), []).append(entry)
+    groups = list(days.items())
+    while any(len(group) > 1 for _, group in groups):
+        for day, group in groups:
+            for entry in group[1::2]:
+                if entry.sha256 not in kept:
+                    yield entry, f"thinned: every other image of {day}, oldest day first"
+            group[:] = group[0::2]
+    singles = [(day, group[0]) for day, group in groups]
+    while len(singles) > 1:
+        for day, entry in singles[1::2]:
+            if entry.sha256 not in kept:
+                yield entry, f"thinned: one day in two kept, {day} dropped (oldest first)"
+        singles = singles[0::2]
+    for day, entry in singles:
+        if entry.sha256 not in kept:
+            yield entry, f"the last image that could be dropped, of {day}"
 
 
 def _dumps(document: dict[str, Any]) -> bytes:

@@ -14,12 +14,14 @@ code  meaning
       time spent, another session holding the outbox): the next session sends it
 ====  ===================================================================================
 
-A session (``run``) captures ``[camera] shots`` frames into the outbox, then writes its
-health log (`~rtcorr.app.monitor.station.health.health_log`, with the errors of the
-sessions before it that no log has carried yet), then syncs
+A session (``run``) captures ``[camera] shots`` frames into the outbox, then holds the
+outbox to ``[station] max_outbox_mb`` (`~rtcorr.app.monitor.station.outbox.Outbox.enforce`:
+older images thinned, the newest ``keep_days`` kept), then writes its health log
+(`~rtcorr.app.monitor.station.health.health_log`, with the errors and the drops of the
+sessions before it that no log has carried yet, ``errors`` and ``dropped``), then syncs
 (`~rtcorr.app.monitor.station.uploader.Uploader`); every file is durable in the outbox
-before any upload starts. ``state.json`` in the outbox keeps the last sync and error for
-``status``.
+before any upload starts. ``push`` holds the outbox to its limit too. ``state.json`` in
+the outbox keeps the last sync and error for ``status``.
 """
 
 from __future__ import annotations
@@ -175,6 +177,21 @@ def sync(config_path: Path | str, stdout: TextIO = sys.stdout) -> int:
         return EXIT_WAITING
 
 
+def _enforce(config: StationConfig, outbox: Outbox, stdout: TextIO, errors: list[str]) -> None:
+    """Hold the outbox to ``max_outbox_mb``; print what was dropped.
+
+    The drops are journalled in ``state.json`` by `Outbox.enforce` (the next log carries
+    them as ``dropped``); a limit that cannot be met goes to `errors`.
+    """
+    mb = config.max_outbox_mb
+    now = datetime.datetime.now(datetime.UTC)
+    lines = outbox.enforce(None if mb is None else int(mb * 1e6), config.keep_days, now)
+    for line in lines:
+        print(f"outbox: {line}", file=stdout)
+        if not line.startswith("dropped "):
+            errors.append(f"outbox: {line}")
+
+
 def _png(image: np.ndarray[Any, Any]) -> bytes:
     from PIL import Image
 
@@ -271,6 +288,7 @@ def run(config_path: Path | str, stdout: TextIO = sys.stdout) -> int:
             except UnsupportedSourceError as error:
                 print(f"error: {config.path}: [camera] source: {error}", file=stdout)
                 return EXIT_CONFIG
+            _enforce(config, outbox, stdout, errors)
             state = outbox.state()
             log = health.health_log(
                 config.name,
@@ -281,6 +299,9 @@ def run(config_path: Path | str, stdout: TextIO = sys.stdout) -> int:
                 synced,
                 waiting=len(outbox.entries()),
             )
+            # What the limit dropped, this session's and those of the pushes since the
+            # last log: the server keeps the lines (a key it does not read is kept).
+            log["dropped"] = list(state.get("dropped", []))
             data = json.dumps(log, indent=1).encode()
             outbox.put(
                 data,
@@ -295,6 +316,7 @@ def run(config_path: Path | str, stdout: TextIO = sys.stdout) -> int:
             )
             # The log carries them now: what stays pending is what comes after.
             state["errors"] = []
+            state["dropped"] = []
             outbox.save_state(state)
             print(
                 f"health: battery {log['battery_v']}, cpu {log['cpu_temperature_c']} °C, "
@@ -315,6 +337,9 @@ def push(
     captured_at: str | None = None,
 ) -> int:
     """``rtcorr station push``: put existing images in the outbox as if captured.
+
+    Then the outbox is held to ``[station] max_outbox_mb`` as by `run` (unless another
+    session holds it).
 
     Parameters
     ----------
@@ -389,6 +414,14 @@ def push(
             f"pushed {path} as {entry.path.name} (captured {entry.meta['captured_at']})",
             file=stdout,
         )
+    try:
+        with _held(outbox):
+            _enforce(config, outbox, stdout, errors)
+    except _Busy:
+        # Dropping under another session's upload would cut it: the next run or push drops.
+        print("push: another session holds the outbox; max_outbox_mb waits for it", file=stdout)
+    if errors:
+        _remember(outbox, None, errors)
     return EXIT_OK
 
 
