@@ -193,14 +193,26 @@ def test_kill_9_during_uploads_and_analysis_loses_and_doubles_nothing(tmp_path: 
         for k, body in enumerate(bodies[:12]):
             uploader(serve.url, token, body, k, chunk=1 << 20).upload()
 
-        # During analysis: 12 more images at once, killed while the worker is at them.
-        for k in range(12, 24):
-            uploader(serve.url, token, bodies[k], k, chunk=1 << 20).upload()
-        before = counts(data)
-        assert before["images"] == 24
-        assert before["results"] < 24, "the analysis was over before the kill"
+        # During analysis: 12 more images, killed as soon as the first of them is analysed,
+        # the worker at the others and the station still uploading.
+        analysed = counts(data)["results"]
+
+        def upload_more() -> None:
+            for k in range(12, 24):
+                try:
+                    uploader(serve.url, token, bodies[k], k, chunk=1 << 20).upload()
+                except Exception:
+                    return  # the kill: sent again after the restart
+
+        more = threading.Thread(target=upload_more)
+        more.start()
+        deadline = time.monotonic() + 60
+        while counts(data)["results"] <= analysed and time.monotonic() < deadline:
+            time.sleep(0.005)
         serve.kill()
+        more.join(timeout=30)
         middle = counts(data)
+        assert analysed < middle["results"] < 24, "the kill did not fall during the analysis"
 
         serve.start()
         for k, body in enumerate(bodies):
@@ -211,7 +223,6 @@ def test_kill_9_during_uploads_and_analysis_loses_and_doubles_nothing(tmp_path: 
         after = counts(data)
     finally:
         serve.stop()
-    assert middle["results"] < 24
     assert after["images"] == after["distinct_sha"] == 24
     assert after["results"] == 24
     assert after["twice"] == []
