@@ -8,6 +8,7 @@ a station ``cam1`` and a viewer ``engineer``, whose tokens the fixture holds.
 
 from __future__ import annotations
 
+import itertools
 import socket
 import threading
 import time
@@ -127,7 +128,7 @@ def _starter(folder: Callable[[], Path]) -> Iterator[Callable[..., Monitor]]:
 @pytest.fixture
 def monitor_on(tmp_path: Path) -> Iterator[Callable[..., Monitor]]:
     """Start servers over given database URLs (``monitor_on(url, **options)``)."""
-    count = iter(range(1000))
+    count = itertools.count()
     yield from _starter(lambda: tmp_path / f"data{next(count)}")
 
 

@@ -116,6 +116,7 @@ def test_gain_and_offset_alone_read_no_motion(context: ServerContext) -> None:
         series = site_series(connection, 1)
     errors = np.array([series.column(f"{p}_{c}") for p in ("p1", "p2") for c in "uv"])
     rms = float(np.sqrt(np.mean(errors**2)))
+    print(f"light alone: {rms:.4f} px RMS over {len(shots)} lights")  # `pytest -rP` shows it
     assert rms <= 0.01, rms
 
 

@@ -141,6 +141,8 @@ def check_series(rows: list[dict[str, str]], files: list[dict[str, Any]]) -> dic
         assert float(row["battery_v"]) == pytest.approx(12.6 - 0.01 * item["index"])
         assert float(row["clock_synced"]) == 1.0
     rms = {name: float(np.sqrt(np.mean(np.square(e)))) for name, e in errors.items()}
+    # The figures docs/monitoring.md and the note quote: `pytest -rP` shows them.
+    print("RMS against the truth, px:", {name: round(value, 4) for name, value in rms.items()})
     assert max(rms.values()) <= 0.01, rms
     # The creep is there, and large against the error: 1.6 px over the two days.
     assert float(rows[-1]["p1_v"]) == pytest.approx(0.8 * 47 / 24, abs=0.02)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import datetime
 import shutil
+from dataclasses import dataclass
 from pathlib import Path
 
 from sqlalchemy import insert, select, update
@@ -39,14 +40,14 @@ def check_name(name: str, what: str) -> str:
     return name
 
 
+@dataclass(frozen=True)
 class SiteChange:
     """What `put_site` did: created the site, or changed its config and queued re-analysis."""
 
-    def __init__(self, site_id: int, version: int, created: bool, queued: int) -> None:
-        self.site_id = site_id
-        self.version = version
-        self.created = created
-        self.queued = queued
+    site_id: int
+    version: int
+    created: bool
+    queued: int
 
 
 def put_site(
